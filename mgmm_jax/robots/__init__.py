@@ -1,0 +1,23 @@
+"""Robot models: parameters, pure dynamics and footprints (no host code)."""
+
+from mgmm_jax.robots.models import (
+    ROBOT_NAMES,
+    Robot,
+    body_corners,
+    body_frames,
+    circle_centers,
+    derivative,
+    make_robot,
+    rk4,
+)
+
+__all__ = [
+    "ROBOT_NAMES",
+    "Robot",
+    "body_corners",
+    "body_frames",
+    "circle_centers",
+    "derivative",
+    "make_robot",
+    "rk4",
+]

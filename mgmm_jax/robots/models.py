@@ -1,0 +1,262 @@
+"""Robot models of `docs/formats.md`: the car and the snake (a car pulling trailers).
+
+Everything here is a pure function of a `Robot` pytree and arrays. The functions take an
+array namespace `xp` (``jax.numpy`` by default, ``numpy`` for the float64 referee) so the
+planner's kernels and the exact verifier integrate the very same equations.
+
+State order: ``s = (x, y, theta, psi, v, theta_1, ..., theta_N)``; control ``u = (a, omega)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mgmm_jax.errors import RobotError
+
+BODY_LENGTH_SNAKE = 0.66  # l in the trailer equation
+HITCH_GAP_SNAKE = 0.01  # d
+
+
+@struct.dataclass
+class Robot:
+    """Parameters of one robot model. Static fields fix shapes; the rest may vary freely.
+
+    Attributes:
+        name: "car" or "snake" (static).
+        n_trailers: N, number of trailers (static); the state has 5 + N entries.
+        wheelbase: f32[] L in ``theta' = v sin(psi) / L``.
+        link: f32[] l + d, the distance between consecutive body reference points.
+        v_max, psi_max, a_max, omega_max: f32[] symmetric bounds.
+        rect: f32[4] body rectangle in its own frame (xmin, xmax, ymin, ymax); all bodies
+            share it.
+        circle_offsets: f32[P,2] footprint circle centres in their body's frame.
+        circle_body: i32[P] which body (0 = tractor, i = trailer i) each circle belongs to.
+        circle_radius: f32[] radius of every footprint circle; the circles cover the rectangles.
+        self_pairs: i32[Q,2] circle pairs of bodies |i - j| >= 2 that must not overlap.
+    """
+
+    name: str = struct.field(pytree_node=False)
+    n_trailers: int = struct.field(pytree_node=False)
+    wheelbase: jax.Array
+    link: jax.Array
+    v_max: jax.Array
+    psi_max: jax.Array
+    a_max: jax.Array
+    omega_max: jax.Array
+    rect: jax.Array
+    circle_offsets: jax.Array
+    circle_body: jax.Array
+    circle_radius: jax.Array
+    self_pairs: jax.Array
+
+    @property
+    def dx(self) -> int:
+        """State dimension 5 + N."""
+        return 5 + self.n_trailers
+
+    @property
+    def n_bodies(self) -> int:
+        return 1 + self.n_trailers
+
+    @property
+    def n_circles(self) -> int:
+        return int(self.circle_offsets.shape[0])
+
+    def start_state(self, state5) -> np.ndarray:
+        """Expand a scene start state to this robot's full state (trailers default to theta).
+
+        Args:
+            state5: f[5] or f[5 + N].
+
+        Returns:
+            f64[dx].
+        """
+        s = np.asarray(state5, dtype=np.float64).reshape(-1)
+        if s.shape[0] == 5:
+            return np.concatenate([s, np.full(self.n_trailers, s[2])])
+        if s.shape[0] == self.dx:
+            return s
+        raise RobotError(
+            f"start state has {s.shape[0]} entries; the {self.name} needs 5 or {self.dx}"
+        )
+
+
+def _cover_circles(rect, nx: int, ny: int) -> tuple[np.ndarray, float]:
+    """Circles at the centres of an nx x ny split of a rectangle, each of radius the
+    half-diagonal of its cell, so their union covers the rectangle."""
+    xmin, xmax, ymin, ymax = rect
+    sx, sy = (xmax - xmin) / nx, (ymax - ymin) / ny
+    gx, gy = np.meshgrid(xmin + sx * (np.arange(nx) + 0.5), ymin + sy * (np.arange(ny) + 0.5))
+    return np.stack([gx.ravel(), gy.ravel()], axis=1), math.hypot(0.5 * sx, 0.5 * sy)
+
+
+def _make(name: str, n_trailers: int, wheelbase: float, link: float, rect, cover):
+    offsets, radius = _cover_circles(rect, *cover)
+    nb = 1 + n_trailers
+    circle_offsets = np.tile(offsets, (nb, 1))
+    circle_body = np.repeat(np.arange(nb), len(offsets))
+    pairs = [
+        (p, q)
+        for p in range(len(circle_body))
+        for q in range(p + 1, len(circle_body))
+        if circle_body[q] - circle_body[p] >= 2
+    ]
+    self_pairs = np.asarray(pairs, dtype=np.int32).reshape(-1, 2)
+    f32 = lambda x: jnp.asarray(x, dtype=jnp.float32)  # noqa: E731
+    return Robot(
+        name=name,
+        n_trailers=n_trailers,
+        wheelbase=f32(wheelbase),
+        link=f32(link),
+        v_max=f32(2.25),
+        psi_max=f32(1.5),
+        a_max=f32(1.0),
+        omega_max=f32(2.7),
+        rect=f32(rect),
+        circle_offsets=f32(circle_offsets),
+        circle_body=jnp.asarray(circle_body, dtype=jnp.int32),
+        circle_radius=f32(radius),
+        self_pairs=jnp.asarray(self_pairs, dtype=jnp.int32),
+    )
+
+
+# Two rows of circles: a single row needs radius >= half the width and then overhangs the
+# short ends by ~0.3 m, which made the SDF check refuse ~10 % of free car states. The car's
+# 5 x 2 cover (r = 0.30 m) overhangs 0.10 m at the ends and 0.08 m at the sides; the snake's
+# 2 x 2 per body (r = 0.21 m) 0.04 and 0.08 m.
+CAR_COVER = (5, 2)
+SNAKE_COVER = (2, 2)
+_ROBOTS = {
+    "car": lambda cover=CAR_COVER: _make("car", 0, 1.6, 0.0, (-0.4, 1.6, -0.45, 0.45), cover),
+    "snake": lambda cover=SNAKE_COVER: _make(
+        "snake",
+        3,
+        BODY_LENGTH_SNAKE,
+        BODY_LENGTH_SNAKE + HITCH_GAP_SNAKE,
+        (0.0, BODY_LENGTH_SNAKE, -0.25, 0.25),
+        cover,
+    ),
+}
+
+ROBOT_NAMES = tuple(_ROBOTS)
+
+
+def make_robot(name: str) -> Robot:
+    """The robot model called `name` ("car" or "snake")."""
+    try:
+        return _ROBOTS[name]()
+    except KeyError:
+        raise RobotError(f"unknown robot {name!r}; known robots: {', '.join(ROBOT_NAMES)}") from None
+
+
+def derivative(robot: Robot, s, u, xp=jnp):
+    """Right-hand side of the motion equations.
+
+    Args:
+        robot: the model.
+        s: f[..., dx] states.
+        u: f[..., 2] controls (a, omega).
+        xp: array namespace (jnp or np).
+
+    Returns:
+        f[..., dx] time derivative.
+    """
+    theta, psi, v = s[..., 2], s[..., 3], s[..., 4]
+    cpsi = xp.cos(psi)
+    parts = [
+        v * xp.cos(theta) * cpsi,
+        v * xp.sin(theta) * cpsi,
+        v * xp.sin(psi) / robot.wheelbase,
+        u[..., 1],
+        u[..., 0],
+    ]
+    prev = theta
+    prod = xp.ones_like(theta)
+    for i in range(robot.n_trailers):
+        th = s[..., 5 + i]
+        diff = prev - th
+        parts.append(v / robot.link * xp.sin(diff) * prod)
+        prod = prod * xp.cos(diff)
+        prev = th
+    return xp.stack(parts, axis=-1)
+
+
+def rk4(robot: Robot, s, u, dt, n_sub: int = 1, xp=jnp):
+    """Classical RK4 over one control step of duration dt, in n_sub equal sub-steps.
+
+    Args:
+        s: f[..., dx]; u: f[..., 2]; dt: f[...] step durations.
+
+    Returns:
+        f[..., dx] the state after dt. No clamping (formats.md).
+    """
+    h = (dt / n_sub)[..., None]
+    for _ in range(n_sub):
+        k1 = derivative(robot, s, u, xp)
+        k2 = derivative(robot, s + 0.5 * h * k1, u, xp)
+        k3 = derivative(robot, s + 0.5 * h * k2, u, xp)
+        k4 = derivative(robot, s + h * k3, u, xp)
+        s = s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return s
+
+
+def body_frames(robot: Robot, s, xp=jnp):
+    """Reference point and heading of every body.
+
+    Args:
+        s: f[..., dx].
+
+    Returns:
+        (pos f[..., NB, 2], cos f[..., NB], sin f[..., NB]).
+    """
+    c0, s0 = xp.cos(s[..., 2]), xp.sin(s[..., 2])
+    p = s[..., 0:2]
+    pos, cs, sn = [p], [c0], [s0]
+    for i in range(robot.n_trailers):
+        ci, si = xp.cos(s[..., 5 + i]), xp.sin(s[..., 5 + i])
+        p = p - robot.link * xp.stack([ci, si], axis=-1)
+        pos.append(p)
+        cs.append(ci)
+        sn.append(si)
+    return xp.stack(pos, axis=-2), xp.stack(cs, axis=-1), xp.stack(sn, axis=-1)
+
+
+def circle_centers(robot: Robot, s, xp=jnp):
+    """World positions of the footprint circle centres.
+
+    Args:
+        s: f[..., dx].
+
+    Returns:
+        f[..., P, 2].
+    """
+    pos, c, sn = body_frames(robot, s, xp)
+    b = robot.circle_body if xp is jnp else np.asarray(robot.circle_body)
+    off = robot.circle_offsets if xp is jnp else np.asarray(robot.circle_offsets)
+    pb, cb, sb = pos[..., b, :], c[..., b], sn[..., b]
+    x = pb[..., 0] + cb * off[:, 0] - sb * off[:, 1]
+    y = pb[..., 1] + sb * off[:, 0] + cb * off[:, 1]
+    return xp.stack([x, y], axis=-1)
+
+
+def body_corners(robot: Robot, s) -> np.ndarray:
+    """Corners of every body rectangle, counter-clockwise, float64 (for exact geometry).
+
+    Args:
+        s: f[..., dx].
+
+    Returns:
+        f64[..., NB, 4, 2].
+    """
+    s = np.asarray(s, dtype=np.float64)
+    pos, c, sn = body_frames(robot, s, np)
+    xmin, xmax, ymin, ymax = np.asarray(robot.rect, dtype=np.float64)
+    local = np.array([[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]])
+    x = pos[..., None, 0] + c[..., None] * local[:, 0] - sn[..., None] * local[:, 1]
+    y = pos[..., None, 1] + sn[..., None] * local[:, 0] + c[..., None] * local[:, 1]
+    return np.stack([x, y], axis=-1)

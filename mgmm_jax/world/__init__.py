@@ -1,0 +1,1 @@
+"""Scenes, their io and validation, SDF grids, exact geometry, families, published importer."""
