@@ -15,7 +15,9 @@ from mgmm_jax.errors import (
     SceneError,
     SolutionError,
 )
-from mgmm_jax.robots import ROBOT_NAMES, Robot, make_robot
+from mgmm_jax.planning.solution import Solution, VerifyResult, load_solution, verify
+from mgmm_jax.planning.steer import SteerConfig, steer
+from mgmm_jax.robots import ROBOT_NAMES, Robot, make_robot, simulate
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.published import convert_folder, load_published
 from mgmm_jax.world.scene import Box, Circle, Polygon, Scene, load_scene, save_scene
@@ -44,4 +46,11 @@ __all__ = [
     "load_scene",
     "make_robot",
     "save_scene",
+    "simulate",
+    "steer",
+    "verify",
+    "load_solution",
+    "Solution",
+    "SteerConfig",
+    "VerifyResult",
 ]

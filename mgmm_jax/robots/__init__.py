@@ -9,6 +9,7 @@ from mgmm_jax.robots.models import (
     derivative,
     make_robot,
     rk4,
+    simulate,
 )
 
 __all__ = [
@@ -20,4 +21,5 @@ __all__ = [
     "derivative",
     "make_robot",
     "rk4",
+    "simulate",
 ]

@@ -9,6 +9,7 @@ State order: ``s = (x, y, theta, psi, v, theta_1, ..., theta_N)``; control ``u =
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -29,14 +30,14 @@ class Robot:
     Attributes:
         name: "car" or "snake" (static).
         n_trailers: N, number of trailers (static); the state has 5 + N entries.
-        wheelbase: f32[] L in ``theta' = v sin(psi) / L``.
-        link: f32[] l + d, the distance between consecutive body reference points.
-        v_max, psi_max, a_max, omega_max: f32[] symmetric bounds.
-        rect: f32[4] body rectangle in its own frame (xmin, xmax, ymin, ymax); all bodies
+        wheelbase: f[] L in ``theta' = v sin(psi) / L``.
+        link: f[] l + d, the distance between consecutive body reference points.
+        v_max, psi_max, a_max, omega_max: f[] symmetric bounds.
+        rect: f[4] body rectangle in its own frame (xmin, xmax, ymin, ymax); all bodies
             share it.
-        circle_offsets: f32[P,2] footprint circle centres in their body's frame.
+        circle_offsets: f[P,2] footprint circle centres in their body's frame.
         circle_body: i32[P] which body (0 = tractor, i = trailer i) each circle belongs to.
-        circle_radius: f32[] radius of every footprint circle; the circles cover the rectangles.
+        circle_radius: f[] radius of every footprint circle; the circles cover the rectangles.
         self_pairs: i32[Q,2] circle pairs of bodies |i - j| >= 2 that must not overlap.
     """
 
@@ -66,6 +67,17 @@ class Robot:
     @property
     def n_circles(self) -> int:
         return int(self.circle_offsets.shape[0])
+
+    def to_numpy(self) -> "Robot":
+        """The same robot with numpy leaves (float64), for the float64 (xp=np) paths."""
+        return jax.tree_util.tree_map(
+            lambda x: np.asarray(x, np.float64 if np.issubdtype(np.asarray(x).dtype, np.floating)
+                                 else np.asarray(x).dtype), self)
+
+    def to_device(self) -> "Robot":
+        """The same robot with device (float32) leaves: pass this to jitted kernels in a
+        hot loop so the leaves are not converted on every call."""
+        return jax.tree_util.tree_map(jnp.asarray, self)
 
     def start_state(self, state5) -> np.ndarray:
         """Expand a scene start state to this robot's full state (trailers default to theta).
@@ -107,7 +119,8 @@ def _make(name: str, n_trailers: int, wheelbase: float, link: float, rect, cover
         if circle_body[q] - circle_body[p] >= 2
     ]
     self_pairs = np.asarray(pairs, dtype=np.int32).reshape(-1, 2)
-    f32 = lambda x: jnp.asarray(x, dtype=jnp.float32)  # noqa: E731
+    # Leaves are float64 numpy: exact for the float64 referee; jit casts them to float32.
+    f32 = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
     return Robot(
         name=name,
         n_trailers=n_trailers,
@@ -119,9 +132,9 @@ def _make(name: str, n_trailers: int, wheelbase: float, link: float, rect, cover
         omega_max=f32(2.7),
         rect=f32(rect),
         circle_offsets=f32(circle_offsets),
-        circle_body=jnp.asarray(circle_body, dtype=jnp.int32),
+        circle_body=np.asarray(circle_body, dtype=np.int32),
         circle_radius=f32(radius),
-        self_pairs=jnp.asarray(self_pairs, dtype=jnp.int32),
+        self_pairs=np.asarray(self_pairs, dtype=np.int32),
     )
 
 
@@ -154,7 +167,7 @@ def make_robot(name: str) -> Robot:
         raise RobotError(f"unknown robot {name!r}; known robots: {', '.join(ROBOT_NAMES)}") from None
 
 
-def derivative(robot: Robot, s, u, xp=jnp):
+def derivative(robot: Robot, s, u, xp=jnp, trig0=None):
     """Right-hand side of the motion equations.
 
     Args:
@@ -162,15 +175,18 @@ def derivative(robot: Robot, s, u, xp=jnp):
         s: f[..., dx] states.
         u: f[..., 2] controls (a, omega).
         xp: array namespace (jnp or np).
+        trig0: optional (cos theta, sin theta) already computed by the caller; trig is the
+            dearest operation on XLA:CPU, so the steering kernel reuses it.
 
     Returns:
         f[..., dx] time derivative.
     """
     theta, psi, v = s[..., 2], s[..., 3], s[..., 4]
+    ct, st = trig0 if trig0 is not None else (xp.cos(theta), xp.sin(theta))
     cpsi = xp.cos(psi)
     parts = [
-        v * xp.cos(theta) * cpsi,
-        v * xp.sin(theta) * cpsi,
+        v * ct * cpsi,
+        v * st * cpsi,
         v * xp.sin(psi) / robot.wheelbase,
         u[..., 1],
         u[..., 0],
@@ -186,18 +202,19 @@ def derivative(robot: Robot, s, u, xp=jnp):
     return xp.stack(parts, axis=-1)
 
 
-def rk4(robot: Robot, s, u, dt, n_sub: int = 1, xp=jnp):
+def rk4(robot: Robot, s, u, dt, n_sub: int = 1, xp=jnp, trig0=None):
     """Classical RK4 over one control step of duration dt, in n_sub equal sub-steps.
 
     Args:
         s: f[..., dx]; u: f[..., 2]; dt: f[...] step durations.
+        trig0: optional (cos, sin) of s's heading, reused by the first stage.
 
     Returns:
         f[..., dx] the state after dt. No clamping (formats.md).
     """
     h = (dt / n_sub)[..., None]
-    for _ in range(n_sub):
-        k1 = derivative(robot, s, u, xp)
+    for i in range(n_sub):
+        k1 = derivative(robot, s, u, xp, trig0 if i == 0 else None)
         k2 = derivative(robot, s + 0.5 * h * k1, u, xp)
         k3 = derivative(robot, s + 0.5 * h * k2, u, xp)
         k4 = derivative(robot, s + h * k3, u, xp)
@@ -205,7 +222,7 @@ def rk4(robot: Robot, s, u, dt, n_sub: int = 1, xp=jnp):
     return s
 
 
-def body_frames(robot: Robot, s, xp=jnp):
+def body_frames(robot: Robot, s, xp=jnp, trig0=None):
     """Reference point and heading of every body.
 
     Args:
@@ -214,7 +231,7 @@ def body_frames(robot: Robot, s, xp=jnp):
     Returns:
         (pos f[..., NB, 2], cos f[..., NB], sin f[..., NB]).
     """
-    c0, s0 = xp.cos(s[..., 2]), xp.sin(s[..., 2])
+    c0, s0 = trig0 if trig0 is not None else (xp.cos(s[..., 2]), xp.sin(s[..., 2]))
     p = s[..., 0:2]
     pos, cs, sn = [p], [c0], [s0]
     for i in range(robot.n_trailers):
@@ -226,7 +243,7 @@ def body_frames(robot: Robot, s, xp=jnp):
     return xp.stack(pos, axis=-2), xp.stack(cs, axis=-1), xp.stack(sn, axis=-1)
 
 
-def circle_centers(robot: Robot, s, xp=jnp):
+def circle_centers(robot: Robot, s, xp=jnp, trig0=None):
     """World positions of the footprint circle centres.
 
     Args:
@@ -235,7 +252,7 @@ def circle_centers(robot: Robot, s, xp=jnp):
     Returns:
         f[..., P, 2].
     """
-    pos, c, sn = body_frames(robot, s, xp)
+    pos, c, sn = body_frames(robot, s, xp, trig0)
     b = robot.circle_body if xp is jnp else np.asarray(robot.circle_body)
     off = robot.circle_offsets if xp is jnp else np.asarray(robot.circle_offsets)
     pb, cb, sb = pos[..., b, :], c[..., b], sn[..., b]
@@ -254,9 +271,33 @@ def body_corners(robot: Robot, s) -> np.ndarray:
         f64[..., NB, 4, 2].
     """
     s = np.asarray(s, dtype=np.float64)
+    robot = robot.to_numpy()
     pos, c, sn = body_frames(robot, s, np)
     xmin, xmax, ymin, ymax = np.asarray(robot.rect, dtype=np.float64)
     local = np.array([[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]])
     x = pos[..., None, 0] + c[..., None] * local[:, 0] - sn[..., None] * local[:, 1]
     y = pos[..., None, 1] + sn[..., None] * local[:, 0] + c[..., None] * local[:, 1]
     return np.stack([x, y], axis=-1)
+
+
+@functools.partial(jax.jit, static_argnames=("n_sub",))
+def _simulate_jit(robot: Robot, states, controls, dt, n_sub: int):
+    return rk4(robot, states, controls, dt, n_sub)
+
+
+def simulate(robot: Robot, states, controls, dt, n_sub: int = 1) -> np.ndarray:
+    """One control step for a batch (numpy in, numpy out; float32 kernel).
+
+    Args:
+        states: f[B, dx]; controls: f[B, 2]; dt: f[B] (or a scalar).
+        n_sub: RK4 sub-steps within each step.
+
+    Returns:
+        f32[B, dx] the states after dt.
+    """
+    states = np.asarray(states, dtype=np.float32)
+    if states.shape[-1] != robot.dx:
+        raise RobotError(f"states have {states.shape[-1]} entries; the {robot.name} needs {robot.dx}")
+    controls = np.asarray(controls, dtype=np.float32)
+    dt = np.broadcast_to(np.asarray(dt, dtype=np.float32), states.shape[:-1])
+    return np.asarray(_simulate_jit(robot, states, controls, dt, int(n_sub)))

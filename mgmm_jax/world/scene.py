@@ -381,6 +381,7 @@ def write_json_atomic(path, data) -> None:
         with os.fdopen(fd, "w") as fh:
             json.dump(data, fh, separators=(",", ":"))
             fh.write("\n")
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a saved file is for everyone to read
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -28,14 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from matplotlib.path import Path as MplPath
 
 from mgmm_jax.robots.models import Robot, circle_centers
 from mgmm_jax.world.scene import Scene
 
 DEFAULT_CELL = 0.05
-BAND = 1.0  # metres; beyond this the grid holds BAND (enough for footprints + margins)
-_PIECE = 1.0  # longest edge piece evaluated as one patch
+BAND = 0.75  # metres; beyond this the grid holds BAND (enough for footprints + margins)
 _BUCKET = 64  # grid sides are rounded up to a multiple of this, so shapes stay few
 
 
@@ -77,59 +75,115 @@ def grid_geometry(bounds, cell: float, pad: float = 1.0):
     return origin, (int(n[1]), int(n[0]))
 
 
-def _edge_pieces(scene: Scene) -> np.ndarray:
-    """All obstacle boundary segments, split to at most _PIECE long: f64[E, 2, 2]."""
-    segs = []
-    for poly in scene.polygons:
-        a, b = poly, np.roll(poly, -1, axis=0)
-        n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / _PIECE).astype(int), 1)
-        seg = np.repeat(np.arange(len(a)), n)
-        k = np.concatenate([np.arange(m) for m in n])
-        t0 = (k / n[seg])[:, None]
-        t1 = ((k + 1) / n[seg])[:, None]
-        d = b[seg] - a[seg]
-        segs.append(np.stack([a[seg] + t0 * d, a[seg] + t1 * d], axis=1))
+_TILE = 16
+
+
+def _segments(scene: Scene) -> np.ndarray:
+    """All polygon boundary segments: f64[E, 2, 2]."""
+    segs = [np.stack([p, np.roll(p, -1, axis=0)], axis=1) for p in scene.polygons]
     return np.concatenate(segs) if segs else np.zeros((0, 2, 2))
+
+
+def _tile_pairs(segs: np.ndarray, origin, cell: float, n_tiles_xy):
+    """(tile, segment) pairs whose tile lies within BAND of the segment."""
+    tx, ty = n_tiles_xy
+    span = _TILE * cell
+    lo = np.minimum(segs[:, 0], segs[:, 1]) - BAND - origin
+    hi = np.maximum(segs[:, 0], segs[:, 1]) + BAND - origin
+    i0 = np.clip(np.floor(lo / span).astype(int), 0, [tx - 1, ty - 1])
+    i1 = np.clip(np.floor(hi / span).astype(int), 0, [tx - 1, ty - 1])
+    nx, ny = i1[:, 0] - i0[:, 0] + 1, i1[:, 1] - i0[:, 1] + 1
+    counts = nx * ny
+    seg = np.repeat(np.arange(len(segs)), counts)
+    k = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    gx = i0[seg, 0] + k % nx[seg]
+    gy = i0[seg, 1] + k // nx[seg]
+    # Keep tiles whose centre is within BAND + half-diagonal of the segment.
+    centre = origin + span * (np.stack([gx, gy], axis=1) + 0.5) - cell / 2
+    a, b = segs[seg, 0], segs[seg, 1]
+    d = b - a
+    t = np.clip(
+        np.einsum("ij,ij->i", centre - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300),
+        0.0,
+        1.0,
+    )
+    near = np.linalg.norm(centre - a - t[:, None] * d, axis=1) <= BAND + span / math.sqrt(2)
+    return gy[near] * tx + gx[near], seg[near]
+
+
+@jax.jit
+def _tile_distances(tile_xy, segs, tile_id, cell, init):
+    """Min distance from every node of every tile to its paired segments.
+
+    Args:
+        tile_xy: f32[P,2] world position of node (0, 0) of each pair's tile.
+        segs: f32[P,2,2] the pair's segment.
+        tile_id: i32[P] tile index; index n_tiles marks padding.
+        init: f32[n_tiles + 1, T*T] the starting values (BAND squared).
+
+    Returns:
+        f32[n_tiles + 1, T*T].
+    """
+    j = jnp.arange(_TILE, dtype=jnp.float32) * cell
+    px = tile_xy[:, 0, None, None] + j[None, None, :] - segs[:, 0, 0, None, None]
+    py = tile_xy[:, 1, None, None] + j[None, :, None] - segs[:, 0, 1, None, None]
+    d = segs[:, 1] - segs[:, 0]
+    dd = jnp.maximum(jnp.sum(d * d, axis=-1), 1e-12)[:, None, None]
+    t = jnp.clip((px * d[:, 0, None, None] + py * d[:, 1, None, None]) / dd, 0.0, 1.0)
+    qx = px - t * d[:, 0, None, None]
+    qy = py - t * d[:, 1, None, None]
+    # Squared distances: the square root is taken once per node, not once per pair.
+    e2 = (qx * qx + qy * qy).reshape(qx.shape[0], -1)
+    return jnp.sqrt(init.at[tile_id].min(e2))
+
+
+def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
+    """bool[H,W]: node strictly inside some polygon (even-odd scanline fill per polygon)."""
+    h, w = shape
+    inside = np.zeros((h, w), dtype=bool)
+    for poly in scene.polygons:
+        r0 = max(int(np.ceil((poly[:, 1].min() - origin[1]) / cell)), 0)
+        r1 = min(int(np.floor((poly[:, 1].max() - origin[1]) / cell)) + 1, h)
+        if r1 <= r0:
+            continue
+        ys = origin[1] + cell * np.arange(r0, r1)
+        a, b = poly, np.roll(poly, -1, axis=0)
+        cross = (a[None, :, 1] > ys[:, None]) != (b[None, :, 1] > ys[:, None])
+        row, edge = np.nonzero(cross)
+        ya, yb = a[edge, 1], b[edge, 1]
+        x = a[edge, 0] + (ys[row] - ya) * (b[edge, 0] - a[edge, 0]) / (yb - ya)
+        col = np.clip(np.ceil((x - origin[0]) / cell).astype(int), 0, w)
+        toggles = np.bincount(row * (w + 1) + col, minlength=(r1 - r0) * (w + 1))
+        toggles = toggles.reshape(r1 - r0, w + 1)[:, :w].astype(np.int16)
+        inside[r0:r1] |= (np.cumsum(toggles, axis=1) & 1).astype(bool)
+    return inside
 
 
 def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> np.ndarray:
     """Exact signed distance to the obstacles at the grid nodes, clamped: f32[H,W]."""
     h, w = shape
-    dist = np.full((h, w), BAND, dtype=np.float64)
-    pad = BAND + cell
-
-    def patch(lo, hi):
-        i0 = np.clip(np.floor((lo - pad - origin) / cell).astype(int), 0, [w, h])
-        i1 = np.clip(np.ceil((hi + pad - origin) / cell).astype(int) + 1, 0, [w, h])
-        return i0, i1
-
-    for (a, b) in _edge_pieces(scene):
-        (x0, y0), (x1, y1) = patch(np.minimum(a, b), np.maximum(a, b))
-        if x1 <= x0 or y1 <= y0:
-            continue
-        px = origin[0] + cell * np.arange(x0, x1) - a[0]
-        py = origin[1] + cell * np.arange(y0, y1) - a[1]
-        d = b - a
-        dd = max(float(d @ d), 1e-300)
-        t = np.clip((px[None, :] * d[0] + py[:, None] * d[1]) / dd, 0.0, 1.0)
-        e = np.hypot(px[None, :] - t * d[0], py[:, None] - t * d[1])
-        np.minimum(dist[y0:y1, x0:x1], e, out=dist[y0:y1, x0:x1])
-    inside = np.zeros((h, w), dtype=bool)
-    for poly in scene.polygons:
-        (x0, y0), (x1, y1) = patch(poly.min(axis=0), poly.max(axis=0))
-        if x1 <= x0 or y1 <= y0:
-            continue
-        gx, gy = np.meshgrid(origin[0] + cell * np.arange(x0, x1),
-                             origin[1] + cell * np.arange(y0, y1))
-        pts = np.stack([gx.ravel(), gy.ravel()], 1)
-        inside[y0:y1, x0:x1] |= MplPath(poly).contains_points(pts).reshape(gx.shape)
-    signed = np.where(inside, -dist, dist)
+    tx, ty = w // _TILE, h // _TILE
+    n_tiles = tx * ty
+    segs = _segments(scene)
+    tile, seg = _tile_pairs(segs, origin, cell, (tx, ty))
+    # Pad the pair count to a power of two so few shapes are ever compiled.
+    n = max(256, 1 << int(np.ceil(np.log2(max(len(tile), 1)))))
+    tile_id = np.full(n, n_tiles, dtype=np.int32)
+    tile_id[: len(tile)] = tile
+    seg_arr = np.zeros((n, 2, 2), dtype=np.float32)
+    seg_arr[: len(seg)] = segs[seg] - origin  # local coordinates keep float32 precise
+    tile_xy = np.zeros((n, 2), dtype=np.float32)
+    tile_xy[: len(tile)] = np.stack([tile % tx, tile // tx], axis=1) * (_TILE * cell)
+    init = jnp.full((n_tiles + 1, _TILE * _TILE), BAND * BAND, dtype=jnp.float32)
+    d = _tile_distances(tile_xy, seg_arr, tile_id, jnp.float32(cell), init)
+    dist = np.asarray(d[:n_tiles]).reshape(ty, tx, _TILE, _TILE).transpose(0, 2, 1, 3)
+    dist = dist.reshape(h, w)
+    signed = np.where(_inside_polygons(scene, origin, cell, shape), -dist, dist)
     for cx, cy, r in scene.circles:
-        (x0, y0), (x1, y1) = patch(np.array([cx - r, cy - r]), np.array([cx + r, cy + r]))
-        gx, gy = np.meshgrid(origin[0] + cell * np.arange(x0, x1),
-                             origin[1] + cell * np.arange(y0, y1))
-        e = np.clip(np.hypot(gx - cx, gy - cy) - r, -BAND, BAND)
-        np.minimum(signed[y0:y1, x0:x1], e, out=signed[y0:y1, x0:x1])
+        gx = origin[0] + cell * np.arange(w)
+        gy = origin[1] + cell * np.arange(h)
+        e = np.clip(np.hypot(gx[None, :] - cx, gy[:, None] - cy) - r, -BAND, BAND)
+        np.minimum(signed, e, out=signed)
     return signed.astype(np.float32)
 
 
@@ -198,10 +252,13 @@ def circle_clearance(sdf: SdfGrid, robot: Robot, centers):
     r = robot.circle_radius
     obst = sdf_lookup(sdf, centers) - r - sdf.error
     b = sdf.bounds
-    walls = jnp.minimum(
-        jnp.minimum(centers[..., 0] - b[0], b[2] - centers[..., 0]),
-        jnp.minimum(centers[..., 1] - b[1], b[3] - centers[..., 1]),
-    ) - r
+    walls = (
+        jnp.minimum(
+            jnp.minimum(centers[..., 0] - b[0], b[2] - centers[..., 0]),
+            jnp.minimum(centers[..., 1] - b[1], b[3] - centers[..., 1]),
+        )
+        - r
+    )
     return jnp.minimum(obst, walls)
 
 
@@ -242,6 +299,25 @@ def is_valid(scene: Scene, robot: Robot, states) -> np.ndarray:
     """
     states = np.asarray(states, dtype=np.float32)
     single = states.ndim == 1
-    states = states.reshape(-1, robot.dx)
-    out = np.asarray(_valid_jit(scene_sdf(scene), robot, states))
+    out = certified_valid(scene_sdf(scene), robot, states.reshape(-1, robot.dx))
     return out[0] if single else out
+
+
+def pad_pow2(x: np.ndarray, minimum: int = 64) -> np.ndarray:
+    """Pad the leading axis to a power of two (repeating row 0), so batch shapes fall into
+    a few buckets and jitted kernels are compiled a few times only."""
+    n = len(x)
+    m = max(minimum, 1 << max(n - 1, 0).bit_length())
+    if m == n:
+        return x
+    return (
+        np.concatenate([x, np.repeat(x[:1], m - n, axis=0)])
+        if n
+        else np.zeros((m, *x.shape[1:]), x.dtype)
+    )
+
+
+def certified_valid(sdf: SdfGrid, robot: Robot, states: np.ndarray) -> np.ndarray:
+    """`valid_kernel` on a host batch f[B, dx], padded to a shape bucket: bool[B]."""
+    states = np.asarray(states, dtype=np.float32)
+    return np.asarray(_valid_jit(sdf, robot, pad_pow2(states)))[: len(states)]

@@ -1,0 +1,188 @@
+"""The batched steering kernel: extend many tree nodes toward many targets at once.
+
+One extension drives a PID controller (gains 10 / 0.1 / 0.1 on steering and on speed, as
+in the seed's code, with a slow-down near the target) from a state toward a target point,
+integrating the dynamics with RK4 one control step at a time. It stops before the first
+step that is not certainly valid, or once the reference point is within `arrive` of the
+target, so `states[b, :steps[b] + 1]` is always a valid prefix.
+
+Validity holds along the whole motion, not only at the step ends: a footprint circle whose
+centre moves by a chord `c` between two checks stays within `0.51 c + 0.005` m of one of the
+two checked positions (the heading turns by at most ~0.35 rad per 0.1 s step, so the arc is
+within 1 % of its chord), and that distance is added to the clearance required at the end of
+the step. The outside checker's 20 exact sub-steps per step are covered by this bound.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mgmm_jax.robots.models import Robot, circle_centers, rk4
+from mgmm_jax.world.scene import Scene
+from mgmm_jax.world.sdf import SdfGrid, circle_clearance, scene_sdf, self_clearance
+
+SWEEP_FACTOR = 0.51  # of the chord between checks (see the module docstring)
+SWEEP_SLACK = 0.005  # metres
+
+
+@dataclasses.dataclass(frozen=True)
+class SteerConfig:
+    """Settings of the steering kernel (static: a change recompiles by design).
+
+    Attributes:
+        dt: duration of one control step (s), <= 0.2 per formats.md.
+        n_sub: RK4 sub-steps per control step.
+        arrive: the extension stops once the reference point is this close to the target (m).
+        slow_radius: the desired speed falls linearly within this distance of the target (m).
+        kp, ki, kd: PID gains, used for both steering and speed (the seed's 10 / 0.1 / 0.1).
+        jitter: per-extension random steering bias (rad) and speed cap spread, so repeated
+            extensions of one node toward one target explore different motions.
+    """
+
+    dt: float = 0.1
+    n_sub: int = 1
+    arrive: float = 1.0
+    slow_radius: float = 3.0
+    kp: float = 10.0
+    ki: float = 0.1
+    kd: float = 0.1
+    jitter: float = 0.15
+
+
+def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, bias, vcap):
+    """PID on steering angle and on speed. Returns (u f[2], integ f[2], err f[2], dist).
+
+    `trig` is (cos, sin) of the heading, computed once per step by the caller.
+    """
+    d = target - s[:2]
+    dist = jnp.sqrt(jnp.sum(d * d))
+    c, sn = trig
+    # One atan2 for the heading error: cross and dot of heading and direction to target.
+    dot = c * d[0] + sn * d[1]
+    alpha = jnp.arctan2(c * d[1] - sn * d[0], dot)
+    psi_des = jnp.clip(alpha + bias, -robot.psi_max, robot.psi_max)
+    turn = jnp.maximum(dot / jnp.maximum(dist, 1e-6), 0.15)  # cos(alpha), no trig
+    v_des = robot.v_max * vcap * turn * jnp.minimum(1.0, dist / cfg.slow_radius)
+    err = jnp.stack([psi_des - s[3], v_des - s[4]])
+    integ = integ + err * cfg.dt
+    deriv = (err - prev) / cfg.dt
+    raw = cfg.kp * err + cfg.ki * integ + cfg.kd * deriv
+    # Clip to the control bounds and so that psi and v stay within theirs over the step
+    # (a hair inside, so float32 rounding cannot step over a bound).
+    psi_lim, v_lim = robot.psi_max - 1e-4, robot.v_max - 1e-4
+    omega = jnp.clip(raw[0], -robot.omega_max, robot.omega_max)
+    omega = jnp.clip(omega, (-psi_lim - s[3]) / cfg.dt, (psi_lim - s[3]) / cfg.dt)
+    acc = jnp.clip(raw[1], -robot.a_max, robot.a_max)
+    acc = jnp.clip(acc, (-v_lim - s[4]) / cfg.dt, (v_lim - s[4]) / cfg.dt)
+    return jnp.stack([acc, omega]), integ, err, dist
+
+
+def _step_clearance(sdf: SdfGrid, robot: Robot, centers, prev_centers):
+    """Least certified clearance over the motion between two checks (scalar)."""
+    chord = jnp.sqrt(jnp.sum((centers - prev_centers) ** 2, axis=-1))
+    sweep = SWEEP_FACTOR * chord + SWEEP_SLACK
+    clear = jnp.min(circle_clearance(sdf, robot, centers) - sweep)
+    if robot.self_pairs.shape[0]:
+        pair_sweep = sweep[robot.self_pairs[:, 0]] + sweep[robot.self_pairs[:, 1]]
+        clear = jnp.minimum(clear, jnp.min(self_clearance(robot, centers) - pair_sweep))
+    return clear
+
+
+def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, state, target, key):
+    """One extension (pure; vmapped by `steer_batch`).
+
+    Args:
+        state: f32[dx] start state (assumed valid).
+        target: f32[2] target point.
+        key: PRNG key for this extension's jitter.
+
+    Returns:
+        states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], reached bool[].
+    """
+    kb, kv = jax.random.split(key)
+    bias = cfg.jitter * jax.random.uniform(kb, (), minval=-1.0, maxval=1.0)
+    vcap = 1.0 - cfg.jitter * 2.0 * jax.random.uniform(kv, ())
+    dt = jnp.float32(cfg.dt)
+
+    def body(carry, _):
+        s, trig, centers, integ, prev, alive, steps, reached = carry
+        u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, bias, vcap)
+        s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
+        trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
+        c_new = circle_centers(robot, s_new, trig0=trig_new)
+        ok = (_step_clearance(sdf, robot, c_new, centers) > 0.0) & alive
+        d_new = s_new[:2] - target
+        arrived = ok & (jnp.sum(d_new * d_new) <= cfg.arrive * cfg.arrive)
+        s = jnp.where(ok, s_new, s)
+        centers = jnp.where(ok, c_new, centers)
+        out = (s, jnp.where(ok, u, 0.0), jnp.where(ok, dt, 0.0))
+        carry = (
+            s,
+            (jnp.where(ok, trig_new[0], trig[0]), jnp.where(ok, trig_new[1], trig[1])),
+            centers,
+            jnp.where(ok, integ_n, integ),
+            jnp.where(ok, err, prev),
+            ok & ~arrived,
+            steps + ok.astype(jnp.int32),
+            reached | arrived,
+        )
+        return carry, out
+
+    # The derivative term starts from the current error, so the first step has no kick.
+    trig0 = (jnp.cos(state[2]), jnp.sin(state[2]))
+    zero = jnp.zeros(2, state.dtype)
+    _, _, err0, d0 = _control(robot, cfg, state, trig0, target, zero, zero, bias, vcap)
+    at_target = d0 <= cfg.arrive
+    init = (
+        state,
+        trig0,
+        circle_centers(robot, state, trig0=trig0),
+        jnp.zeros(2, state.dtype),
+        err0,
+        ~at_target,
+        jnp.int32(0),
+        at_target,
+    )
+    carry, (states, controls, dts) = jax.lax.scan(body, init, None, length=max_steps)
+    states = jnp.concatenate([state[None], states], axis=0)
+    return states, controls, dts, carry[6], carry[7]
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))
+def steer_batch(sdf: SdfGrid, robot: Robot, states, targets, keys, cfg: SteerConfig,
+                max_steps: int):
+    """`steer_one` over a batch: states f32[B,dx], targets f32[B,2], keys [B] (jitted)."""
+    fn = functools.partial(steer_one, sdf, robot, cfg, max_steps)
+    return jax.vmap(fn)(states, targets, keys)
+
+
+def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps: int = 40,
+          cfg: SteerConfig = SteerConfig()):
+    """Extend a batch of states toward a batch of target points (numpy in, numpy out).
+
+    Args:
+        scene: the scene (its SDF grid is cached per scene).
+        robot: from `make_robot`.
+        states: f[B,dx] start states (valid).
+        targets: f[B,2] target points.
+        seed: integer seed of the per-extension jitter.
+        max_steps: K, the most control steps per extension.
+        cfg: kernel settings.
+
+    Returns:
+        dict with states f32[B,K+1,dx], controls f32[B,K,2], dt f32[B,K], steps i32[B] and
+        reached bool[B]; `states[b, :steps[b] + 1]` is the valid prefix of extension b.
+    """
+    states = np.asarray(states, dtype=np.float32).reshape(-1, robot.dx)
+    targets = np.asarray(targets, dtype=np.float32).reshape(-1, 2)
+    if len(states) != len(targets):
+        raise ValueError(f"{len(states)} states but {len(targets)} targets")
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(states))
+    out = steer_batch(scene_sdf(scene), robot, states, targets, keys, cfg, int(max_steps))
+    names = ("states", "controls", "dt", "steps", "reached")
+    return {k: np.asarray(v) for k, v in zip(names, out)}

@@ -1,0 +1,41 @@
+"""Shared fixtures. The default test run needs only the repository (tests/data and the
+package's example scenes); tests of the full published benchmark use ../shared and skip
+with a clear message when it is missing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+import mgmm_jax as mg
+
+ROOT = Path(__file__).resolve().parents[1]
+TEST_DATA = ROOT / "tests" / "data" / "paper-instances"
+SHARED = ROOT.parent / "shared" / "data" / "paper-instances"
+EXAMPLES = ROOT / "mgmm_jax" / "data" / "examples"
+
+
+@pytest.fixture(scope="session")
+def published_root() -> Path:
+    """The few published instances copied into the repository."""
+    return TEST_DATA
+
+
+@pytest.fixture(scope="session")
+def shared_root() -> Path:
+    """The full published benchmark in ../shared (skips when absent)."""
+    if not (SHARED / "Obstacles").is_dir():
+        pytest.skip(f"the full published instances are not at {SHARED} (only CI and "
+                    "developer machines have ../shared)")
+    return SHARED
+
+
+@pytest.fixture(scope="session")
+def example_scenes():
+    return {p.stem: mg.load_scene(p) for p in sorted(EXAMPLES.glob("*.json"))}
+
+
+@pytest.fixture(scope="session")
+def maze_scene(example_scenes):
+    return example_scenes["maze-9-001"]
