@@ -343,7 +343,8 @@ def validate_placement(scene: Scene, source: str = "<scene>") -> None:
                        f"{scene.bounds.tolist()}")
     if points_in_obstacles(np.array([[x, y]]), scene)[0]:
         raise ctx.fail("start.state", f"position ({x:g}, {y:g}) is inside an obstacle")
-    t = np.linspace(-1.0, 1.0, _GOAL_COVER_SAMPLES)
+    # Interior samples only: a goal whose free part is its boundary alone is covered.
+    t = np.linspace(-1.0, 1.0, _GOAL_COVER_SAMPLES + 2)[1:-1]
     gx, gy = np.meshgrid(t, t)
     unit = np.stack([gx.ravel(), gy.ravel()], axis=1)
     pts = scene.goals[:, None, :2] + unit[None] * scene.goals[:, None, 2:]

@@ -1,0 +1,114 @@
+"""The batched steering kernel: valid prefixes, bounds, jit vs eager, vmap vs loop,
+no retrace, determinism."""
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+import mgmm_jax as mg
+from mgmm_jax.planning.solution import SUBSTEPS, substates
+from mgmm_jax.planning.steer import SteerConfig, steer_batch, steer_one
+from mgmm_jax.world.scene import scene_from_json
+from mgmm_jax.world.sdf import scene_sdf
+
+K = 30
+
+
+def valid_starts(scene, robot, n, seed):
+    rng = np.random.default_rng(seed)
+    s = np.zeros((8 * n, robot.dx))
+    s[:, :2] = rng.uniform(2, 48, (8 * n, 2))
+    s[:, 2] = rng.uniform(-np.pi, np.pi, 8 * n)
+    s[:, 5:] = s[:, 2:3]
+    s = s[mg.is_valid(scene, robot, s)][:n]
+    targets = s[:, :2] + rng.normal(0, 6, (len(s), 2))
+    return s, targets
+
+
+@pytest.mark.parametrize("robot_name", mg.ROBOT_NAMES)
+def test_prefix_valid_and_within_bounds(maze_scene, robot_name):
+    robot = mg.make_robot(robot_name)
+    s, t = valid_starts(maze_scene, robot, 48, 0)
+    out = mg.steer(maze_scene, robot, s, t, seed=3, max_steps=K)
+    assert out["states"].shape == (len(s), K + 1, robot.dx)
+    assert out["controls"].shape == (len(s), K, 2) and out["dt"].shape == (len(s), K)
+    assert out["steps"].max() > 5, "extensions should make progress"
+    for b in range(len(s)):
+        n = out["steps"][b]
+        st, u, dt = out["states"][b, : n + 1], out["controls"][b, :n], out["dt"][b, :n]
+        np.testing.assert_allclose(st[0], s[b], atol=1e-5)
+        assert np.all(np.abs(u[:, 0]) <= 1.0) and np.all(np.abs(u[:, 1]) <= 2.7)
+        assert np.all(dt > 0) and np.all(dt <= 0.2) and np.all(out["dt"][b, n:] == 0)
+        assert np.all(np.abs(st[:, 3]) <= 1.5) and np.all(np.abs(st[:, 4]) <= 2.25)
+        if n:
+            # exact validity at the outside checker's 20 sub-steps of every step
+            sub = substates(robot, st, u, dt).reshape(-1, robot.dx)
+            assert mg.is_valid_exact(maze_scene, robot, sub).all()
+            assert len(sub) == SUBSTEPS * n
+        # after the stop the state is held
+        np.testing.assert_array_equal(out["states"][b, n:], np.repeat(st[-1:], K + 1 - n, 0))
+        if out["reached"][b]:
+            assert np.linalg.norm(st[-1, :2] - t[b]) <= 1.0 + 1e-5
+
+
+def test_arrival_stops_early():
+    scene = scene_from_json({
+        "format": "mgmm-scene/1", "bounds": [0, 0, 30, 30], "obstacles": [],
+        "goals": [{"center": [25, 25], "half_extent": [1, 1]}],
+        "start": {"state": [5, 5, 0, 0, 0]}})
+    robot = mg.make_robot("car")
+    s = robot.start_state(scene.start)[None]
+    out = mg.steer(scene, robot, s, np.array([[12.0, 9.0]]), max_steps=100)
+    n = out["steps"][0]
+    assert out["reached"][0] and 0 < n < 100
+    assert np.linalg.norm(out["states"][0, n, :2] - [12, 9]) <= 1.0
+    assert np.linalg.norm(out["states"][0, n - 1, :2] - [12, 9]) > 1.0
+
+
+def test_jit_matches_eager_and_vmap_matches_loop(maze_scene):
+    robot = mg.make_robot("car")
+    s, t = valid_starts(maze_scene, robot, 6, 1)
+    sdf = scene_sdf(maze_scene)
+    cfg = SteerConfig()
+    keys = jax.random.split(jax.random.PRNGKey(0), len(s))
+    s32, t32 = s.astype(np.float32), t.astype(np.float32)
+    batched = steer_batch(sdf, robot, s32, t32, keys, cfg, 12)
+    for b in range(len(s)):
+        single = steer_one(sdf, robot, cfg, 12, s32[b], t32[b], keys[b])
+        with jax.disable_jit():
+            eager = steer_one(sdf, robot, cfg, 12, s32[b], t32[b], keys[b])
+        for x, y, z in zip(batched, single, eager):
+            np.testing.assert_allclose(np.asarray(x[b]), np.asarray(y), atol=1e-4)
+            np.testing.assert_allclose(np.asarray(y), np.asarray(z), atol=1e-3)
+
+
+def test_no_retrace_across_scenes_of_one_bucket(example_scenes):
+    robot = mg.make_robot("car").to_device()
+    cfg = SteerConfig(jitter=0.1)  # a fresh config: its own cache entry, counted from zero
+    traced = chex.assert_max_traces(n=1)(steer_one)
+    fn = jax.jit(jax.vmap(traced, in_axes=(None, None, None, None, 0, 0, 0)),
+                 static_argnums=(2, 3))
+    shapes = set()
+    for i, scene in enumerate(example_scenes.values()):
+        sdf = scene_sdf(scene)
+        shapes.add(sdf.shape)
+        s, t = valid_starts(scene, robot, 16, i)
+        s = np.resize(s, (16, robot.dx)).astype(np.float32)
+        t = np.resize(t, (16, 2)).astype(np.float32)
+        keys = jax.random.split(jax.random.PRNGKey(i), 16)
+        for it in range(3):
+            fn(sdf, robot, cfg, 20, s, t, keys)
+    assert len(shapes) == 1 and len(example_scenes) >= 3
+    chex.clear_trace_counter()
+
+
+def test_determinism_by_seed(maze_scene):
+    robot = mg.make_robot("car")
+    s, t = valid_starts(maze_scene, robot, 32, 2)
+    a = mg.steer(maze_scene, robot, s, t, seed=5, max_steps=K)
+    b = mg.steer(maze_scene, robot, s, t, seed=5, max_steps=K)
+    c = mg.steer(maze_scene, robot, s, t, seed=6, max_steps=K)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(a["states"], c["states"])

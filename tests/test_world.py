@@ -1,0 +1,229 @@
+"""Scenes: io, every rejection of formats.md, the published importer, SDF values,
+conservativeness of the fast check against exact geometry."""
+
+import copy
+import json
+import math
+
+import numpy as np
+import pytest
+
+import mgmm_jax as mg
+from mgmm_jax.world.published import (
+    convert_folder,
+    goal_points,
+    load_published_instance,
+    main as convert_main,
+)
+from mgmm_jax.world.scene import scene_from_json
+from mgmm_jax.world.sdf import BAND, build_sdf, grid_error, sdf_lookup
+
+
+def base_scene_json():
+    return {
+        "format": "mgmm-scene/1",
+        "name": "unit",
+        "family": "any",
+        "bounds": [0.0, 0.0, 20.0, 20.0],
+        "obstacles": [
+            {"polygon": [[2, 2], [4, 2], [4, 4], [2, 4]]},
+            {"box": {"center": [10, 10], "half_extent": [1, 1], "angle": 0.0}},
+            {"circle": {"center": [15, 5], "radius": 1.0}},
+        ],
+        "goals": [{"center": [17, 17], "half_extent": [1, 1]}],
+        "start": {"state": [6, 6, 0, 0, 0]},
+    }
+
+
+def test_roundtrip(tmp_path):
+    scene = scene_from_json(base_scene_json())
+    mg.save_scene(scene, tmp_path / "s.json")
+    again = mg.load_scene(tmp_path / "s.json")
+    assert again.to_json() == scene.to_json()
+    assert len(again.polygons) == 2 and again.circles.shape == (1, 3)
+
+
+def _mut(path, value):
+    data = base_scene_json()
+    node = data
+    for key in path[:-1]:
+        node = node[key]
+    if value is KeyError:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    return data
+
+
+REJECTIONS = [
+    ("unknown format", ("format",), "mgmm-scene/2", "format"),
+    ("missing field", ("goals",), KeyError, "goals: missing field"),
+    ("missing start", ("start",), KeyError, "start: missing field"),
+    ("non-finite", ("bounds",), [0, 0, float("nan"), 20], "bounds: non-finite"),
+    ("few points", ("obstacles", 0, "polygon"), [[1, 1], [2, 2]], "at least 3"),
+    ("self-intersecting", ("obstacles", 0, "polygon"), [[0, 0], [2, 2], [2, 0], [0, 2]],
+     "intersects itself"),
+    ("goal outside", ("goals", 0, "center"), [19.5, 17], "goals[0]: region"),
+    ("start outside", ("start", "state"), [25, 6, 0, 0, 0], "outside the bounds"),
+    ("start in obstacle", ("start", "state"), [3, 3, 0, 0, 0], "inside an obstacle"),
+    ("goal covered", ("goals", 0, "center"), [10, 10], "entirely covered"),
+    ("wrong state length", ("start", "state"), [6, 6, 0], "start.state: has 3 entries"),
+    ("unknown obstacle", ("obstacles", 1), {"blob": {}}, "unknown obstacle kind"),
+    ("bad radius", ("obstacles", 2, "circle", "radius"), -1, "must be positive"),
+]
+
+
+@pytest.mark.parametrize("what,path,value,message", REJECTIONS, ids=[r[0] for r in REJECTIONS])
+def test_every_rejection_names_file_and_field(tmp_path, what, path, value, message):
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps(_mut(path, value)))
+    with pytest.raises(mg.SceneError) as info:
+        mg.load_scene(f)
+    assert str(f) in str(info.value) and message in str(info.value)
+    assert isinstance(info.value, ValueError) and isinstance(info.value, mg.MgmmError)
+
+
+def test_unreadable_and_invalid_json(tmp_path):
+    with pytest.raises(mg.SceneError, match="cannot read"):
+        mg.load_scene(tmp_path / "missing.json")
+    (tmp_path / "x.json").write_text("{not json")
+    with pytest.raises(mg.SceneError, match="invalid JSON at line 1"):
+        mg.load_scene(tmp_path / "x.json")
+
+
+def test_save_is_atomic(tmp_path, monkeypatch):
+    scene = scene_from_json(base_scene_json())
+    target = tmp_path / "s.json"
+    mg.save_scene(scene, target)
+    before = target.read_text()
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(json, "dump", boom)
+    with pytest.raises(RuntimeError):
+        mg.save_scene(scene, target)
+    assert target.read_text() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["s.json"]
+
+
+def test_importer_on_real_published_files(published_root):
+    scene = load_published_instance(published_root, "maze", 3, 1)
+    assert scene.name == "maze-9-001" and scene.family == "maze"
+    assert scene.n_goals == 8 and scene.goals[:, 2:].tolist() == [[1.0, 1.0]] * 8
+    first = (published_root / "Obstacles" / "Maze_3" / "1.txt").read_text().split()
+    assert len(scene.obstacles) == int(first[0])
+    pts = goal_points(published_root, "maze", 3)
+    centres = {tuple(c) for c in scene.goals[:, :2]} | {tuple(scene.start[:2])}
+    assert centres == {tuple(p) for p in pts}
+    np.testing.assert_array_equal(scene.start[2:], [0, 0, 0])
+    # storage polygons repeat a vertex; the importer drops it rather than failing
+    storage = load_published_instance(published_root, "storage", 4, 2)
+    assert storage.n_goals == 15
+
+
+def test_convert_command(published_root, tmp_path, capsys):
+    assert convert_main([str(published_root), str(tmp_path / "out")]) == 0
+    files = sorted((tmp_path / "out").rglob("*.json"))
+    assert len(files) == 6 and "wrote 6 scenes" in capsys.readouterr().out
+    for f in files:
+        mg.load_scene(f)  # every converted file passes the loader's validation
+    assert convert_main([str(tmp_path), str(tmp_path / "o2")]) == 2
+
+
+def test_convert_full_published_folder(shared_root, tmp_path):
+    written = convert_folder(shared_root, tmp_path, families=["storage"], grids=[4])
+    assert len(written) == 200
+
+
+def test_published_bad_file(tmp_path):
+    (tmp_path / "o.txt").write_text("2\n3\n0 0 1 0 1 1\n")
+    (tmp_path / "i.txt").write_text("CurrentState [ 1 1 ]\nNrGoals 0\n")
+    with pytest.raises(mg.SceneError, match="polygon 1"):
+        mg.load_published(tmp_path / "o.txt", tmp_path / "i.txt")
+
+
+# --------------------------------------------------------------------------- SDF
+
+
+def box_scene():
+    data = base_scene_json()
+    data["obstacles"] = [{"box": {"center": [10, 10], "half_extent": [1, 1]}}]
+    return scene_from_json(data)
+
+
+def test_sdf_values_at_hand_computed_nodes():
+    scene = box_scene()
+    sdf = build_sdf(scene, cell=0.05)
+    vals = np.asarray(sdf.values)
+    origin = np.asarray(sdf.origin, dtype=np.float64)
+
+    def node(x, y):
+        i, j = np.round((np.array([x, y]) - origin) / 0.05).astype(int)
+        return vals[j, i]
+
+    assert node(11.5, 10.0) == pytest.approx(0.5, abs=1e-5)  # right of the box
+    assert node(10.0, 8.7) == pytest.approx(0.3, abs=1e-5)  # below
+    assert node(11.3, 11.4) == pytest.approx(math.hypot(0.3, 0.4), abs=1e-5)  # off a corner
+    assert node(10.0, 10.8) == pytest.approx(-0.2, abs=1e-5)  # inside, 0.2 from the top
+    assert node(10.0, 10.0) == pytest.approx(-BAND)  # deep inside: clamped
+    assert node(3.0, 3.0) == pytest.approx(BAND)  # far away: clamped
+    # interpolation between nodes stays within the stated error of the true distance
+    rng = np.random.default_rng(0)
+    p = rng.uniform(8.0, 12.0, (2000, 2)).astype(np.float32)
+    d_true = np.hypot(np.maximum(np.abs(p[:, 0] - 10) - 1, 0), np.maximum(np.abs(p[:, 1] - 10) - 1, 0))
+    got = np.asarray(sdf_lookup(sdf, p))
+    out = d_true > 0
+    assert np.all(got[out] - np.minimum(d_true[out], BAND) <= grid_error(0.05))
+
+
+def test_empty_scene_sdf():
+    data = base_scene_json()
+    data["obstacles"] = []
+    sdf = build_sdf(scene_from_json(data))
+    assert np.all(np.asarray(sdf.values) == BAND)
+
+
+def random_states(robot, scene, n, rng):
+    xmin, ymin, xmax, ymax = scene.bounds
+    s = np.zeros((n, robot.dx))
+    s[:, 0] = rng.uniform(xmin, xmax, n)
+    s[:, 1] = rng.uniform(ymin, ymax, n)
+    s[:, 2] = rng.uniform(-np.pi, np.pi, n)
+    s[:, 3] = rng.uniform(-1.5, 1.5, n)
+    s[:, 4] = rng.uniform(-2.25, 2.25, n)
+    if robot.n_trailers:
+        s[:, 5:] = s[:, 2:3] + rng.normal(0, 0.4, (n, robot.n_trailers))
+    return s
+
+
+@pytest.mark.parametrize("robot_name", mg.ROBOT_NAMES)
+def test_fast_check_is_conservative_on_published(example_scenes, robot_name):
+    robot = mg.make_robot(robot_name)
+    rng = np.random.default_rng(7)
+    rates = []
+    for scene in example_scenes.values():
+        s = random_states(robot, scene, 3000, rng)
+        fast = mg.is_valid(scene, robot, s)
+        exact = mg.is_valid_exact(scene, robot, s)
+        assert not np.any(fast & ~exact), "the fast check called a colliding state valid"
+        rates.append(np.sum(~fast & exact) / max(exact.sum(), 1))
+    # at most 5 % of truly free states are refused
+    assert max(rates) <= 0.05, rates
+
+
+def test_exact_check_known_cases():
+    scene = box_scene()
+    car = mg.make_robot("car")
+    free = [5.0, 5.0, 0, 0, 0]
+    touching = [7.0, 10.0, 0, 0, 0]  # front bumper at x = 8.6 < 9: free
+    hit = [7.5, 10.0, 0, 0, 0]  # front bumper at 9.1 > 9: overlaps the box
+    inside_wall = [0.2, 5.0, 0, 0, 0]  # rear bumper outside the bounds
+    too_fast = [5.0, 5.0, 0, 0, 2.3]
+    got = mg.is_valid_exact(scene, car, np.array([free, touching, hit, inside_wall, too_fast]))
+    assert got.tolist() == [True, True, False, False, False]
+    snake = mg.make_robot("snake")
+    folded = [5.0, 5.0, 0.0, 0, 0, math.pi, math.pi, 0.0]  # body 2 folds back onto body 0
+    straight = [5.0, 5.0, 0.0, 0, 0, 0.0, 0.0, 0.0]
+    assert mg.is_valid_exact(scene, snake, np.array([folded, straight])).tolist() == [False, True]
+    assert mg.is_valid(scene, snake, np.array([folded, straight])).tolist() == [False, True]
