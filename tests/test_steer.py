@@ -112,3 +112,26 @@ def test_determinism_by_seed(maze_scene):
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
     assert not np.array_equal(a["states"], c["states"])
+
+
+@pytest.mark.parametrize("robot_name", mg.ROBOT_NAMES)
+def test_matches_numpy_reference(maze_scene, robot_name):
+    from mgmm_jax.planning.steer import jitter
+    from mgmm_jax.planning.steer_numpy import steer_numpy
+
+    robot = mg.make_robot(robot_name)
+    s, t = valid_starts(maze_scene, robot, 32, 4)
+    cfg = SteerConfig()
+    keys = jax.random.split(jax.random.PRNGKey(9), len(s))
+    bias, vcap = (np.asarray(x, np.float64) for x in jax.vmap(lambda k: jitter(cfg, k))(keys))
+    sdf = scene_sdf(maze_scene)
+    got = steer_batch(sdf, robot, s.astype(np.float32), t.astype(np.float32), keys, cfg, K)
+    want = steer_numpy(sdf, robot, cfg, K, s, t, bias, vcap)
+    steps_j, steps_n = np.asarray(got[3]), want[3]
+    # float32 vs float64 may flip a borderline validity decision near the end; most agree
+    same = steps_j == steps_n
+    assert same.mean() >= 0.85
+    for b in np.flatnonzero(same):
+        n = steps_j[b]
+        np.testing.assert_allclose(np.asarray(got[0][b, : n + 1]), want[0][b, : n + 1], atol=2e-2)
+        assert bool(got[4][b]) == bool(want[4][b])

@@ -93,6 +93,14 @@ def _step_clearance(sdf: SdfGrid, robot: Robot, centers, prev_centers):
     return clear
 
 
+def jitter(cfg: SteerConfig, key):
+    """The per-extension steering bias (rad) and speed-cap factor drawn from `key`."""
+    kb, kv = jax.random.split(key)
+    bias = cfg.jitter * jax.random.uniform(kb, (), minval=-1.0, maxval=1.0)
+    vcap = 1.0 - cfg.jitter * 2.0 * jax.random.uniform(kv, ())
+    return bias, vcap
+
+
 def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, state, target, key):
     """One extension (pure; vmapped by `steer_batch`).
 
@@ -104,9 +112,7 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
     Returns:
         states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], reached bool[].
     """
-    kb, kv = jax.random.split(key)
-    bias = cfg.jitter * jax.random.uniform(kb, (), minval=-1.0, maxval=1.0)
-    vcap = 1.0 - cfg.jitter * 2.0 * jax.random.uniform(kv, ())
+    bias, vcap = jitter(cfg, key)
     dt = jnp.float32(cfg.dt)
 
     def body(carry, _):
