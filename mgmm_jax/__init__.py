@@ -15,6 +15,7 @@ from mgmm_jax.errors import (
     SceneError,
     SolutionError,
 )
+from mgmm_jax.planners import PLANNER_NAMES, make_planner, plan
 from mgmm_jax.planning.solution import Solution, VerifyResult, load_solution, verify
 from mgmm_jax.planning.steer import SteerConfig, steer
 from mgmm_jax.robots import ROBOT_NAMES, Robot, make_robot, simulate
@@ -26,6 +27,9 @@ from mgmm_jax.world.sdf import SdfGrid, build_sdf, is_valid
 __version__ = "0.1.0"
 
 __all__ = [
+    "PLANNER_NAMES",
+    "make_planner",
+    "plan",
     "ROBOT_NAMES",
     "Box",
     "Circle",

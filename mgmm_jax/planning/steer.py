@@ -39,6 +39,9 @@ class SteerConfig:
         n_sub: RK4 sub-steps per control step.
         arrive: the extension stops once the reference point is this close to the target (m).
         slow_radius: the desired speed falls linearly within this distance of the target (m).
+        slow_clearance: ... and within this certified clearance of an obstacle (m), down
+            to `min_speed_frac` (0 turns it off; the grid saturates at BAND, so values
+            above ~0.4 m slow the robot everywhere).
         kp, ki, kd: PID gains, used for both steering and speed (the seed's 10 / 0.1 / 0.1).
         jitter: per-extension random steering bias (rad) and speed cap spread, so repeated
             extensions of one node toward one target explore different motions.
@@ -48,16 +51,19 @@ class SteerConfig:
     n_sub: int = 1
     arrive: float = 1.0
     slow_radius: float = 3.0
+    slow_clearance: float = 0.0
+    min_speed_frac: float = 0.3
     kp: float = 10.0
     ki: float = 0.1
     kd: float = 0.1
     jitter: float = 0.15
 
 
-def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, bias, vcap):
+def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, bias, vcap, clear):
     """PID on steering angle and on speed. Returns (u f[2], integ f[2], err f[2], dist).
 
-    `trig` is (cos, sin) of the heading, computed once per step by the caller.
+    `trig` is (cos, sin) of the heading, computed once per step by the caller; `clear` is
+    the state's certified clearance from the last validity check (no extra lookup).
     """
     d = target - s[:2]
     dist = jnp.sqrt(jnp.sum(d * d))
@@ -67,7 +73,8 @@ def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, bias,
     alpha = jnp.arctan2(c * d[1] - sn * d[0], dot)
     psi_des = jnp.clip(alpha + bias, -robot.psi_max, robot.psi_max)
     turn = jnp.maximum(dot / jnp.maximum(dist, 1e-6), 0.15)  # cos(alpha), no trig
-    v_des = robot.v_max * vcap * turn * jnp.minimum(1.0, dist / cfg.slow_radius)
+    near = jnp.clip(clear / cfg.slow_clearance, cfg.min_speed_frac, 1.0) if cfg.slow_clearance else 1.0
+    v_des = robot.v_max * vcap * turn * near * jnp.minimum(1.0, dist / cfg.slow_radius)
     err = jnp.stack([psi_des - s[3], v_des - s[4]])
     integ = integ + err * cfg.dt
     deriv = (err - prev) / cfg.dt
@@ -116,12 +123,14 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
     dt = jnp.float32(cfg.dt)
 
     def body(carry, _):
-        s, trig, centers, integ, prev, alive, steps, reached = carry
-        u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, bias, vcap)
+        s, trig, centers, clear, integ, prev, alive, steps, reached = carry
+        u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, bias, vcap,
+                                      clear)
         s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
         trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
         c_new = circle_centers(robot, s_new, trig0=trig_new)
-        ok = (_step_clearance(sdf, robot, c_new, centers) > 0.0) & alive
+        clear_new = _step_clearance(sdf, robot, c_new, centers)
+        ok = (clear_new > 0.0) & alive
         d_new = s_new[:2] - target
         arrived = ok & (jnp.sum(d_new * d_new) <= cfg.arrive * cfg.arrive)
         s = jnp.where(ok, s_new, s)
@@ -131,6 +140,7 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
             s,
             (jnp.where(ok, trig_new[0], trig[0]), jnp.where(ok, trig_new[1], trig[1])),
             centers,
+            jnp.where(ok, clear_new, clear),
             jnp.where(ok, integ_n, integ),
             jnp.where(ok, err, prev),
             ok & ~arrived,
@@ -142,12 +152,15 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
     # The derivative term starts from the current error, so the first step has no kick.
     trig0 = (jnp.cos(state[2]), jnp.sin(state[2]))
     zero = jnp.zeros(2, state.dtype)
-    _, _, err0, d0 = _control(robot, cfg, state, trig0, target, zero, zero, bias, vcap)
+    c0 = circle_centers(robot, state, trig0=trig0)
+    clear0 = _step_clearance(sdf, robot, c0, c0)
+    _, _, err0, d0 = _control(robot, cfg, state, trig0, target, zero, zero, bias, vcap, clear0)
     at_target = d0 <= cfg.arrive
     init = (
         state,
         trig0,
-        circle_centers(robot, state, trig0=trig0),
+        c0,
+        clear0,
         jnp.zeros(2, state.dtype),
         err0,
         ~at_target,
@@ -156,7 +169,7 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
     )
     carry, (states, controls, dts) = jax.lax.scan(body, init, None, length=max_steps)
     states = jnp.concatenate([state[None], states], axis=0)
-    return states, controls, dts, carry[6], carry[7]
+    return states, controls, dts, carry[7], carry[8]
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))

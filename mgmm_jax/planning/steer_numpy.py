@@ -50,7 +50,18 @@ def steer_numpy(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, st
     n = len(s)
     psi_lim, v_lim = float(rn.psi_max) - 1e-4, float(rn.v_max) - 1e-4
 
-    def control(s, integ, prev):
+    def clearance(c_new, centers):
+        sweep = SWEEP_FACTOR * np.linalg.norm(c_new - centers, axis=-1) + SWEEP_SLACK
+        walls = np.minimum(np.minimum(c_new[..., 0] - b[0], b[2] - c_new[..., 0]),
+                           np.minimum(c_new[..., 1] - b[1], b[3] - c_new[..., 1])) - r
+        clear = (np.minimum(_lookup(values, origin, cell, c_new) - r - err, walls) - sweep).min(1)
+        if len(rn.self_pairs):
+            p, q = rn.self_pairs[:, 0], rn.self_pairs[:, 1]
+            gap = np.linalg.norm(c_new[:, p] - c_new[:, q], axis=-1) - 2 * r
+            clear = np.minimum(clear, (gap - sweep[:, p] - sweep[:, q]).min(axis=1))
+        return clear
+
+    def control(s, integ, prev, clear):
         d = tg - s[:, :2]
         dist = np.hypot(d[:, 0], d[:, 1])
         c, sn = np.cos(s[:, 2]), np.sin(s[:, 2])
@@ -58,7 +69,8 @@ def steer_numpy(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, st
         alpha = np.arctan2(c * d[:, 1] - sn * d[:, 0], dot)
         psi_des = np.clip(alpha + bias, -float(rn.psi_max), float(rn.psi_max))
         turn = np.maximum(dot / np.maximum(dist, 1e-6), 0.15)
-        v_des = float(rn.v_max) * vcap * turn * np.minimum(1.0, dist / cfg.slow_radius)
+        near = np.clip(clear / cfg.slow_clearance, cfg.min_speed_frac, 1.0) if cfg.slow_clearance else 1.0
+        v_des = float(rn.v_max) * vcap * turn * near * np.minimum(1.0, dist / cfg.slow_radius)
         e = np.stack([psi_des - s[:, 3], v_des - s[:, 4]], axis=1)
         integ = integ + e * cfg.dt
         raw = cfg.kp * e + cfg.ki * integ + cfg.kd * (e - prev) / cfg.dt
@@ -69,30 +81,25 @@ def steer_numpy(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, st
         return np.stack([ac, om], axis=1), integ, e, dist
 
     zero = np.zeros((n, 2))
-    _, _, prev, d0 = control(s, zero, zero)
+    centers = circle_centers(rn, s, np)
+    clear = clearance(centers, centers)
+    _, _, prev, d0 = control(s, zero, zero, clear)
     integ = zero.copy()
     alive = d0 > cfg.arrive
     reached = ~alive
     steps = np.zeros(n, dtype=np.int64)
-    centers = circle_centers(rn, s, np)
     out_s = np.empty((n, max_steps + 1, robot.dx))
     out_u = np.zeros((n, max_steps, 2))
     out_dt = np.zeros((n, max_steps))
     out_s[:, 0] = s
     dtv = np.full(n, cfg.dt)
     for k in range(max_steps):
-        u, integ_n, e, _ = control(s, integ, prev)
+        u, integ_n, e, _ = control(s, integ, prev, clear)
         s_new = rk4(rn, s, u, dtv, cfg.n_sub, xp=np)
         c_new = circle_centers(rn, s_new, np)
-        sweep = SWEEP_FACTOR * np.linalg.norm(c_new - centers, axis=-1) + SWEEP_SLACK
-        walls = np.minimum(np.minimum(c_new[..., 0] - b[0], b[2] - c_new[..., 0]),
-                           np.minimum(c_new[..., 1] - b[1], b[3] - c_new[..., 1])) - r
-        clear = np.minimum(_lookup(values, origin, cell, c_new) - r - err, walls) - sweep
-        ok = alive & (clear.min(axis=1) > 0)
-        if len(rn.self_pairs):
-            p, q = rn.self_pairs[:, 0], rn.self_pairs[:, 1]
-            gap = np.linalg.norm(c_new[:, p] - c_new[:, q], axis=-1) - 2 * r
-            ok &= (gap - sweep[:, p] - sweep[:, q]).min(axis=1) > 0
+        clear_new = clearance(c_new, centers)
+        ok = alive & (clear_new > 0)
+        clear = np.where(ok, clear_new, clear)
         arrived = ok & (np.sum((s_new[:, :2] - tg) ** 2, axis=1) <= cfg.arrive ** 2)
         s = np.where(ok[:, None], s_new, s)
         centers = np.where(ok[:, None, None], c_new, centers)

@@ -207,3 +207,72 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# --------------------------------------------------------------------------- published results
+
+RESULT_PLANNERS = {"dromos": "Juve", "sequential-rrt": "RRT"}
+
+
+def read_published_results(root, planner: str, family: str, grid: int) -> list[dict]:
+    """Lines of `Results/<Planner><Scene>ForCar_<g>.txt` as dicts.
+
+    Keys: status (1 solved, 0 time limit, -1 unsolvable), solve_time (wall time of the whole
+    run, roadmap included), roadmap_time, distance, end_time, start (x, y), goals f[G,2].
+    """
+    path = (Path(root) / "Results" /
+            f"{RESULT_PLANNERS[planner]}{PUBLISHED_NAMES[family]}ForCar_{grid}.txt")
+    rows = []
+    for line in path.read_text().splitlines():
+        t = line.split()
+        if len(t) < 9:
+            continue
+        nums = [float(x) for x in t[2:]]
+        rows.append({
+            "status": int(t[0]),
+            "roadmap_time": nums[1],
+            "solve_time": nums[2],
+            "distance": nums[3],
+            "end_time": nums[4],
+            "start": tuple(nums[5:7]),
+            "goals": np.asarray(nums[7:], dtype=np.float64).reshape(-1, 2),
+        })
+    return rows
+
+
+def match_published(rows: list[dict], scene: Scene) -> dict | None:
+    """The published line whose start and goal coordinates are those of `scene`.
+
+    Several instances share a start; lines are in instance order, so callers that need the
+    i-th such instance should use `published_by_instance`.
+    """
+    start = tuple(np.round(scene.start[:2], 3))
+    for r in rows:
+        if tuple(np.round(r["start"], 3)) == start and len(r["goals"]) == scene.n_goals:
+            return r
+    return None
+
+
+def published_by_instance(root, planner: str, family: str, grid: int) -> dict[int, dict]:
+    """Published result lines keyed by instance index.
+
+    Lines are in instance order and failed runs may be missing, so a line is assigned to the
+    next instance (in order) whose start point it names.
+    """
+    rows = read_published_results(root, planner, family, grid)
+    starts = {}
+    folder = Path(root) / "Instances" / f"{PUBLISHED_NAMES[family]}CarNrGrids{grid}"
+    for p in folder.glob("*.txt"):
+        if p.stem.isdigit():
+            starts[int(p.stem)] = tuple(np.round(read_published_instance(p)[0], 3))
+    order = sorted(starts)
+    out, pos = {}, 0
+    for r in rows:
+        s = tuple(np.round(r["start"], 3))
+        while pos < len(order) and starts[order[pos]] != s:
+            pos += 1
+        if pos == len(order):
+            break
+        out[order[pos]] = r
+        pos += 1
+    return out

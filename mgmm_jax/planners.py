@@ -1,0 +1,127 @@
+"""The planner registry and `plan`, the one call that turns a scene into a verified solution.
+
+    dromos          = grouped search + roadmap guide (planning/search.py, planning/roadmap.py)
+    sequential-rrt  = goals in one tour order from the root, kinodynamic RRT to each in turn
+
+Every solved result has passed `verify` (exact geometry) before it is returned; a failure
+returns `solved=False` with `stats["reason"]` and does not raise. The one refusal that does
+raise is a start state invalid for the chosen robot (`PlanningError`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mgmm_jax.errors import MgmmError, PlanningError
+from mgmm_jax.planning.roadmap import RoadmapConfig, build_roadmap
+from mgmm_jax.planning.rrt import RRTConfig, sequential_rrt
+from mgmm_jax.planning.search import RoadmapGuide, SearchConfig, grouped_search
+from mgmm_jax.planning.solution import Solution, goal_hits, path_length, verify
+from mgmm_jax.robots.models import Robot, make_robot
+from mgmm_jax.world.exact import is_valid_exact
+from mgmm_jax.world.scene import Scene, load_scene
+from mgmm_jax.world.sdf import scene_sdf
+
+
+def _dromos(scene, sdf, robot, start, seed, deadline, stats):
+    t = time.perf_counter()
+    rm = build_roadmap(scene, sdf, robot, np.random.default_rng(seed), RoadmapConfig())
+    stats["time_roadmap"] = time.perf_counter() - t
+    stats["roadmap_edges"] = int(len(rm.edges))
+    t = time.perf_counter()
+    guide = RoadmapGuide(rm)
+    stats["time_tours"] = time.perf_counter() - t
+    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, SearchConfig(),
+                         deadline=deadline)
+    stats["time_search"] = res.seconds
+    stats.update(iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
+                 extensions=res.extensions)
+    if not res.solved:
+        return None, res.reason, {"tree": res.tree, "roadmap": rm}
+    _, states, controls, dt = res.tree.path_to(res.node)
+    return (states, controls, dt), "", {"tree": res.tree, "roadmap": rm}
+
+
+def _sequential_rrt(scene, sdf, robot, start, seed, deadline, stats):
+    res = sequential_rrt(scene, sdf, robot, start, seed, deadline, RRTConfig())
+    stats.update(time_search=res.seconds, iterations=res.iterations, tree_size=res.tree_size,
+                 extensions=res.extensions, time_tours=res.tour_seconds)
+    if not res.solved:
+        return None, res.reason, {}
+    return (res.states, res.controls, res.dt), "", {}
+
+
+PLANNERS = {"dromos": _dromos, "sequential-rrt": _sequential_rrt}
+PLANNER_NAMES = tuple(PLANNERS)
+
+
+def make_planner(name: str):
+    """The planner function called `name`."""
+    try:
+        return PLANNERS[name]
+    except KeyError:
+        raise MgmmError(f"unknown planner {name!r}; known planners: {', '.join(PLANNERS)}") from None
+
+
+def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "dromos",
+         seed: int = 0, time_limit: float = 10.0, return_debug: bool = False):
+    """Plan a trajectory that visits every goal of `scene`.
+
+    Args:
+        scene: a Scene, or the path of an `mgmm-scene/1` file (then the runtime includes
+            reading it, as the paper measures).
+        robot: "car", "snake" or a Robot.
+        planner: a name from PLANNER_NAMES.
+        seed: the same seed gives the same solution.
+        time_limit: seconds for the whole run, scene reading included.
+        return_debug: also return a dict with the planner's tree / roadmap (for pictures).
+
+    Returns:
+        Solution (and the debug dict when asked). `stats` holds the time per stage (sdf,
+        roadmap, tours, search, verify), iterations, tree size and groups.
+
+    Raises:
+        SceneError: the scene file is invalid. PlanningError: the start state is invalid
+        for the robot. MgmmError: unknown robot or planner name.
+    """
+    t0 = time.perf_counter()
+    fn = make_planner(planner)
+    if not isinstance(scene, Scene):
+        scene = load_scene(scene)
+    robot = make_robot(robot) if isinstance(robot, str) else robot
+    deadline = t0 + time_limit
+    stats: dict = {"seed": seed, "time_limit": time_limit}
+    start = robot.start_state(scene.start)
+    if not is_valid_exact(scene, robot, start[None])[0]:
+        raise PlanningError(
+            f"scene {scene.name!r}: the start state {np.round(start, 3).tolist()} is invalid for "
+            f"the {robot.name} (a body touches an obstacle or leaves the bounds)")
+    t = time.perf_counter()
+    sdf = scene_sdf(scene)
+    stats["time_sdf"] = time.perf_counter() - t
+    traj, reason, debug = fn(scene, sdf, robot, start, seed, deadline, stats)
+    if traj is None:
+        sol = Solution.unsolved(scene.name, planner, robot.name, reason,
+                                time.perf_counter() - t0, robot.dx, **stats)
+        return (sol, debug) if return_debug else sol
+    states, controls, dt = (np.asarray(x, dtype=np.float64) for x in traj)
+    states[0] = start  # the float32 tree holds the start rounded; formats wants it exact
+    hits = goal_hits(scene, states)
+    first = np.where(hits.any(axis=0), hits.argmax(axis=0), -1)
+    order = [int(g) for g in np.argsort(first, kind="stable")]
+    sol = Solution(scene.name, planner, robot.name, True, states, controls, dt, order,
+                   [int(first[g]) for g in order], path_length(states), 0.0, stats)
+    t = time.perf_counter()
+    check = verify(scene, sol, robot)
+    stats["time_verify"] = time.perf_counter() - t
+    stats["verify_exact_checks"] = check.exact_checks
+    runtime = time.perf_counter() - t0
+    if not check.ok:
+        sol = Solution.unsolved(scene.name, planner, robot.name, f"verify_failed: {check.reason}",
+                                runtime, robot.dx, **stats)
+    else:
+        sol.runtime_s = runtime
+    return (sol, debug) if return_debug else sol

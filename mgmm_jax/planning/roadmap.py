@@ -1,0 +1,163 @@
+"""The roadmap guide of DROMOS: a PRM over the free space and, from every goal, the shortest
+roadmap path and its cost to every roadmap vertex (Dijkstra, `scipy.sparse.csgraph`).
+
+Vertices are valid robot states (x, y, theta) found by one batched validity kernel; the
+start and the goal centres are vertices too. Edges join each vertex to its ~25 nearest
+neighbours (`scipy.spatial.cKDTree`) and are checked every 0.2 m in one batched kernel:
+an edge is kept when a disc of the robot's half-width clears every checked point (the
+certified SDF bound), which is the corridor a robot driving along it needs at least.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from mgmm_jax.robots.models import Robot
+from mgmm_jax.world.scene import Scene
+from mgmm_jax.world.sdf import SdfGrid, certified_valid, sdf_lookup
+
+
+@dataclasses.dataclass(frozen=True)
+class RoadmapConfig:
+    """Attributes: samples (vertex count), neighbors (k of the kNN graph), edge_step (m
+    between edge checks), sample_batch (candidates per validity call), max_edge (m)."""
+
+    samples: int = 3000
+    neighbors: int = 25
+    edge_step: float = 0.2
+    sample_batch: int = 4096
+    max_edge: float = 6.0
+
+
+@dataclasses.dataclass
+class Roadmap:
+    """A roadmap with shortest paths to every goal.
+
+    Attributes:
+        xy: f64[V,2] vertex positions (the start is vertex V-G-1, goal g is vertex V-G+g).
+        edges: i64[E,2] kept edges.
+        goal_vertex: i64[G]; start_vertex: int.
+        dist: f64[G,V] roadmap cost from every vertex to goal g (inf if disconnected).
+        pred: i32[G,V] next vertex on the shortest path from a vertex toward goal g
+            (Dijkstra's predecessor in the tree rooted at goal g; -9999 at the root).
+        kd: cKDTree over xy, for the region (nearest vertex) of a position.
+    """
+
+    xy: np.ndarray
+    edges: np.ndarray
+    goal_vertex: np.ndarray
+    start_vertex: int
+    dist: np.ndarray
+    pred: np.ndarray
+    kd: cKDTree
+
+    def region(self, xy) -> np.ndarray:
+        """i64[M]: the nearest roadmap vertex of each position f[M,2]."""
+        return self.kd.query(np.asarray(xy, dtype=np.float64).reshape(-1, 2))[1]
+
+    def goal_distances(self) -> np.ndarray:
+        """f64[G,G]: roadmap cost from goal i to goal j."""
+        return self.dist[:, self.goal_vertex].T.copy()
+
+    def path(self, vertex: int, goal: int, max_len: int = 10_000) -> np.ndarray:
+        """Vertex indices of the shortest roadmap path from `vertex` to goal `goal`."""
+        out = [vertex]
+        p = self.pred[goal]
+        while out[-1] != self.goal_vertex[goal] and p[out[-1]] >= 0 and len(out) < max_len:
+            out.append(int(p[out[-1]]))
+        return np.asarray(out)
+
+
+@functools.partial(jax.jit, static_argnames=("n_points",))
+def _edge_clear(sdf: SdfGrid, a, b, radius, n_points: int):
+    """bool[E]: every point at fractions 0..1 (n_points) of a->b clears the disc radius."""
+    t = jnp.linspace(0.0, 1.0, n_points)
+    pts = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
+    return jnp.all(sdf_lookup(sdf, pts) - sdf.error > radius, axis=1)
+
+
+def sample_states(scene: Scene, sdf: SdfGrid, robot: Robot, n: int, rng: np.random.Generator,
+                  batch: int = 4096) -> np.ndarray:
+    """n valid robot states (x, y, theta, 0, 0, trailers = theta) drawn uniformly: f64[n,dx]."""
+    xmin, ymin, xmax, ymax = scene.bounds
+    out, have = [], 0
+    for _ in range(200):
+        s = np.zeros((batch, robot.dx))
+        s[:, 0] = rng.uniform(xmin, xmax, batch)
+        s[:, 1] = rng.uniform(ymin, ymax, batch)
+        s[:, 2] = rng.uniform(-np.pi, np.pi, batch)
+        s[:, 5:] = s[:, 2:3]
+        ok = certified_valid(sdf, robot, s)
+        out.append(s[ok])
+        have += int(ok.sum())
+        if have >= n:
+            break
+    return np.concatenate(out)[:n]
+
+
+def half_width(robot: Robot) -> float:
+    rect = np.asarray(robot.rect, dtype=np.float64)
+    return 0.5 * float(rect[3] - rect[2])
+
+
+def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Generator,
+                  cfg: RoadmapConfig = RoadmapConfig()) -> Roadmap:
+    """Sample, connect, check and search the roadmap of a scene."""
+    verts = sample_states(scene, sdf, robot, cfg.samples, rng, cfg.sample_batch)[:, :2]
+    xy = np.concatenate([verts, scene.start[None, :2], scene.goals[:, :2]])
+    g = scene.n_goals
+    start_vertex = len(xy) - g - 1
+    goal_vertex = np.arange(len(xy) - g, len(xy))
+    kd = cKDTree(xy)
+    k = min(cfg.neighbors + 1, len(xy))
+    dist, nbr = kd.query(xy, k=k, distance_upper_bound=cfg.max_edge)
+    i = np.repeat(np.arange(len(xy)), k - 1)
+    j = nbr[:, 1:].reshape(-1)
+    d = dist[:, 1:].reshape(-1)
+    fin = np.isfinite(d)
+    # Each unordered pair once, whether one or both ends chose it (1-D keys sort fast).
+    lo, hi = np.minimum(i[fin], j[fin]), np.maximum(i[fin], j[fin])
+    key = np.unique(lo.astype(np.int64) * len(xy) + hi)
+    pairs = np.stack([key // len(xy), key % len(xy)], axis=1)
+    if len(pairs):
+        a, b = xy[pairs[:, 0]], xy[pairs[:, 1]]
+        n_points = int(np.ceil(cfg.max_edge / cfg.edge_step)) + 1
+        # Bucket edges by length so short ones do not pay for the longest.
+        lengths = np.linalg.norm(b - a, axis=1)
+        ok = np.zeros(len(pairs), dtype=bool)
+        for lo, hi in ((0.0, 2.0), (2.0, 4.0), (4.0, np.inf)):
+            sel = np.flatnonzero((lengths >= lo) & (lengths < hi))
+            if len(sel) == 0:
+                continue
+            npts = int(np.ceil(min(hi, cfg.max_edge) / cfg.edge_step)) + 1
+            npts = min(npts, n_points)
+            aa = _pad(a[sel]).astype(np.float32)
+            bb = _pad(b[sel]).astype(np.float32)
+            res = np.asarray(_edge_clear(sdf, aa, bb, jnp.float32(half_width(robot)), npts))
+            ok[sel] = res[: len(sel)]
+        pairs = pairs[ok]
+        w = np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=1)
+    else:
+        w = np.zeros(0)
+    n = len(xy)
+    graph = csr_matrix((np.concatenate([w, w]),
+                        (np.concatenate([pairs[:, 0], pairs[:, 1]]),
+                         np.concatenate([pairs[:, 1], pairs[:, 0]]))), shape=(n, n))
+    dist_g, pred = dijkstra(graph, directed=False, indices=goal_vertex, return_predecessors=True)
+    return Roadmap(xy=xy, edges=pairs, goal_vertex=goal_vertex, start_vertex=start_vertex,
+                   dist=dist_g, pred=pred, kd=kd)
+
+
+def _pad(x: np.ndarray) -> np.ndarray:
+    """Pad rows to a power of two (min 1024) so edge batches reuse compiled shapes."""
+    n = len(x)
+    m = max(1024, 1 << max(n - 1, 0).bit_length())
+    return np.concatenate([x, np.repeat(x[:1], m - n, axis=0)]) if m > n else x

@@ -1,0 +1,157 @@
+"""SequentialRRT, the seed's baseline: the goals in one fixed tour order taken at the root
+(the optimal open tour over straight-line distances), then a kinodynamic RRT to each goal in
+turn, with 5 % goal bias, on the same batched steering kernel and tree storage as DROMOS.
+
+Each host iteration draws `batch` targets, finds each one's nearest tree node (positions;
+a KD-tree rebuilt as the tree doubles, plus brute force over the nodes added since), and
+extends all of them in one `steer_batch` call. When a node reaches the current goal, the
+next RRT grows from that node; the tree keeps every segment so the trajectory is read back
+through the parents.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mgmm_jax.planning.search import goal_hits
+from mgmm_jax.planning.steer import SteerConfig, steer_batch
+from mgmm_jax.planning.tours import make_tour_solver
+from mgmm_jax.planning.tree import MotionTree
+from mgmm_jax.robots.models import Robot
+from mgmm_jax.world.scene import Scene
+from mgmm_jax.world.sdf import SdfGrid
+
+
+@dataclasses.dataclass(frozen=True)
+class RRTConfig:
+    """Attributes: batch (extensions per steer call), max_steps (per extension), goal_bias,
+    file_every (every k-th step and the last become nearest-neighbour candidates)."""
+
+    batch: int = 64
+    max_steps: int = 20
+    goal_bias: float = 0.05
+    file_every: int = 5
+    # A random target is a direction to grow in, not a place to stop at: arrive only very
+    # close, so an extension runs its full duration unless it meets an obstacle.
+    steer: SteerConfig = SteerConfig(arrive=0.3)
+
+
+@dataclasses.dataclass
+class RRTResult:
+    solved: bool
+    states: np.ndarray | None
+    controls: np.ndarray | None
+    dt: np.ndarray | None
+    order: list
+    iterations: int
+    tree_size: int
+    extensions: int
+    seconds: float
+    tour_seconds: float
+    reason: str = ""
+
+
+class _Candidates:
+    """Nearest-neighbour index over node positions: a KD-tree of the older nodes and brute
+    force over the recent ones, folded into the KD-tree once they pass `REBUILD`."""
+
+    REBUILD = 2048
+
+    def __init__(self, nodes: np.ndarray, xy: np.ndarray):
+        self.nodes = np.asarray(nodes, dtype=np.int64)
+        self.xy = np.asarray(xy, dtype=np.float64)
+        self.kd = cKDTree(self.xy)
+        self._new_nodes, self._new_xy = [], []
+        self.recent_nodes = np.zeros(0, dtype=np.int64)
+        self.recent_xy = np.zeros((0, 2))
+
+    def add(self, nodes, xy):
+        self._new_nodes.append(np.asarray(nodes, dtype=np.int64))
+        self._new_xy.append(np.asarray(xy, dtype=np.float64))
+        self.recent_nodes = np.concatenate([self.recent_nodes, *self._new_nodes])
+        self.recent_xy = np.concatenate([self.recent_xy, *self._new_xy])
+        self._new_nodes, self._new_xy = [], []
+        if len(self.recent_nodes) > max(self.REBUILD, len(self.nodes) // 4):
+            self.nodes = np.concatenate([self.nodes, self.recent_nodes])
+            self.xy = np.concatenate([self.xy, self.recent_xy])
+            self.kd = cKDTree(self.xy)
+            self.recent_nodes = np.zeros(0, dtype=np.int64)
+            self.recent_xy = np.zeros((0, 2))
+
+    def nearest(self, q: np.ndarray) -> np.ndarray:
+        """i64[M]: the tree node nearest to each query position f[M,2]."""
+        d, i = self.kd.query(q)
+        best = self.nodes[i]
+        if len(self.recent_nodes):
+            dr = np.sum((q[:, None, :] - self.recent_xy[None]) ** 2, axis=-1)
+            j = dr.argmin(axis=1)
+            better = dr[np.arange(len(q)), j] < d * d
+            best = np.where(better, self.recent_nodes[j], best)
+        return best
+
+
+def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: int,
+                   deadline: float, cfg: RRTConfig = RRTConfig()) -> RRTResult:
+    """Plan to every goal of `scene` in one fixed order, one RRT per goal."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    key = jax.random.PRNGKey(seed)
+    robot_dev = robot.to_device()
+    goals = scene.goals
+    n_goals = len(goals)
+    full = (1 << n_goals) - 1
+    centres = goals[:, :2]
+    eu = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    tours = make_tour_solver(eu)
+    start_state = np.asarray(start_state, dtype=np.float32)
+    root_mask = int(goal_hits(goals, start_state[None, :2].astype(np.float64))[0])
+    order, _ = tours.tour(np.linalg.norm(centres - start_state[:2], axis=1), full & ~root_mask)
+    tour_seconds = time.perf_counter() - t0
+    tree = MotionTree(start_state, root_mask, capacity=8192)
+    lo, hi = scene.bounds[:2], scene.bounds[2:]
+    B, K = cfg.batch, cfg.max_steps
+    root, it, extensions = 0, 0, 0
+    pending = [g for g in order]
+    cand = _Candidates(np.array([0]), start_state[None, :2])
+    while pending and time.perf_counter() < deadline:
+        goal = pending[0]
+        if tree.reached[root] >> goal & 1:
+            pending.pop(0)
+            continue
+        targets = rng.uniform(lo, hi, (B, 2))
+        bias = rng.random(B) < cfg.goal_bias
+        targets[bias] = centres[goal]
+        parents = cand.nearest(targets)
+        keys = jax.random.split(jax.random.fold_in(key, it), B)
+        out = steer_batch(sdf, robot_dev, tree.states[parents], targets.astype(np.float32),
+                          keys, cfg.steer, K)
+        states, controls, dts, steps = (np.asarray(x) for x in out[:4])
+        it += 1
+        extensions += B
+        hits = goal_hits(goals, states[:, 1:, :2].astype(np.float64))
+        masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
+        ids = tree.add_chains(parents, states, controls, dts, steps, masks)
+        got = np.flatnonzero(((masks >> goal) & 1).astype(bool).reshape(-1) & (ids.reshape(-1) >= 0))
+        if len(got):
+            root = int(ids.reshape(-1)[got[0]])
+            reached = int(tree.reached[root])
+            pending = [g for g in pending if not (reached >> g) & 1]
+            cand = _Candidates(np.array([root]), tree.states[root:root + 1, :2])
+            continue
+        k = np.arange(K)[None, :]
+        file_mask = (ids >= 0) & (((k + 1) % cfg.file_every == 0) | (k == steps[:, None] - 1))
+        if file_mask.any():
+            new = ids[file_mask]
+            cand.add(new, tree.states[new, :2])
+    seconds = time.perf_counter() - t0
+    if pending:
+        return RRTResult(False, None, None, None, order, it, tree.size, extensions, seconds,
+                         tour_seconds, "time_limit")
+    _, states, controls, dt = tree.path_to(root)
+    return RRTResult(True, states, controls, dt, order, it, tree.size, extensions, seconds,
+                     tour_seconds)

@@ -1,0 +1,239 @@
+"""The grouped motion-tree search of DROMOS (and, with another guide, of MGMM).
+
+The tree is partitioned into groups keyed by (region, unreached goals), where a node's
+region is its nearest guide vertex. A group's tour is the optimal open tour over its
+unreached goals from its region (one O(G) read of the exact tour table), and its weight
+is the published code's 1e10 / (cost * 2^(1 + #unreached)), discounted by 0.95 each time
+the group is selected. Each host iteration:
+
+1. takes the heaviest groups, picks random nodes in them and, per node, a target near the
+   guide path to the group's first tour goal (follow) or anywhere (explore);
+2. extends all of them in ONE batched `steer_batch` call;
+3. appends the accepted steps to the tree, updates the reached-goal masks, and files the
+   new nodes into (possibly new) groups.
+
+It stops when a node has reached every goal, or at the time limit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Protocol
+
+import jax
+import numpy as np
+
+from mgmm_jax.planning.steer import SteerConfig, steer_batch
+from mgmm_jax.planning.tours import make_tour_solver
+from mgmm_jax.planning.tree import MotionTree
+from mgmm_jax.robots.models import Robot
+from mgmm_jax.world.scene import Scene
+from mgmm_jax.world.sdf import SdfGrid
+
+
+class Guide(Protocol):
+    """What the grouped search needs from a roadmap (DROMOS) or a memory map (MGMM)."""
+
+    def region(self, xy: np.ndarray) -> np.ndarray:
+        """i64[M] region (guide vertex) of each position f[M,2]."""
+
+    def start_costs(self, region: int) -> np.ndarray:
+        """f64[G] guide cost from a region to every goal."""
+
+    def goal_distances(self) -> np.ndarray:
+        """f64[G,G] guide cost between goals (the tour table's input)."""
+
+    def waypoint(self, region: int, goal: int) -> np.ndarray:
+        """f64[2] the point to steer toward, ahead along the guide path to `goal`."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchConfig:
+    """Attributes:
+        batch: extensions per host iteration (one steer call).
+        max_steps: control steps per extension.
+        groups_per_iter: at most this many groups share a batch.
+        explore: probability of a uniformly random target instead of a guide waypoint.
+        target_noise: radius (m) of the disc around the waypoint the target is drawn in.
+        discount: weight factor applied to a group each time it is selected.
+        file_every: every k-th step of an extension (and its last) is filed into a group;
+            the steps between stay in the tree for the trajectory only.
+        steer: the steering kernel's settings.
+    """
+
+    batch: int = 128
+    max_steps: int = 30
+    groups_per_iter: int = 16
+    explore: float = 0.1
+    target_noise: float = 1.0
+    discount: float = 0.95
+    file_every: int = 5
+    steer: SteerConfig = SteerConfig()
+
+
+@dataclasses.dataclass
+class SearchResult:
+    solved: bool
+    tree: MotionTree
+    node: int  # the node that reached every goal (-1 if unsolved)
+    iterations: int
+    groups: int
+    reason: str = ""
+    seconds: float = 0.0
+    extensions: int = 0
+
+
+class _Groups:
+    """Group bookkeeping: key -> id, and per id its nodes, weight, tour."""
+
+    def __init__(self):
+        self.ids: dict[tuple[int, int], int] = {}
+        self.nodes: list[list[int]] = []
+        self.weight: list[float] = []
+        self.first_goal: list[int] = []
+        self.region: list[int] = []
+        self.unreached: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+
+def goal_hits(goals: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """i64[...] bitmask of the goal squares (f[G,4]) containing each position f[..., 2]."""
+    inside = np.all(np.abs(xy[..., None, :] - goals[:, :2]) <= goals[:, 2:], axis=-1)
+    return inside.astype(np.int64) @ (1 << np.arange(len(goals), dtype=np.int64))
+
+
+def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start_state,
+                   seed: int, time_limit: float, cfg: SearchConfig = SearchConfig(),
+                   deadline: float | None = None) -> SearchResult:
+    """Run the grouped search until a node reaches every goal or time runs out."""
+    t0 = time.perf_counter()
+    deadline = deadline if deadline is not None else t0 + time_limit
+    rng = np.random.default_rng(seed)
+    key = jax.random.PRNGKey(seed)
+    robot_dev = robot.to_device()
+    goals = scene.goals
+    n_goals = len(goals)
+    full = (1 << n_goals) - 1
+    tours = make_tour_solver(guide.goal_distances())
+    lo, hi = scene.bounds[:2], scene.bounds[2:]
+
+    start_state = np.asarray(start_state, dtype=np.float32)
+    root_mask = int(goal_hits(goals, start_state[None, :2].astype(np.float64))[0])
+    tree = MotionTree(start_state, root_mask, capacity=8192)
+    groups = _Groups()
+
+    def file_nodes(nodes: np.ndarray) -> None:
+        xy = tree.states[nodes, :2].astype(np.float64)
+        regions = guide.region(xy)
+        masks = tree.reached[nodes]
+        for node, region, mask in zip(nodes.tolist(), regions.tolist(), masks.tolist()):
+            unreached = full & ~mask
+            gid = groups.ids.get((region, unreached))
+            if gid is None:
+                order, cost = tours.tour(guide.start_costs(region), unreached)
+                if not np.isfinite(cost):
+                    cost = 1e6  # the guide sees no way: keep the group, at the lowest weight
+                gid = len(groups)
+                groups.ids[(region, unreached)] = gid
+                groups.nodes.append([])
+                groups.weight.append(1e10 / (max(cost, 1e-3) * 2.0 ** (1 + bin(unreached).count("1"))))
+                groups.first_goal.append(order[0] if order else -1)
+                groups.region.append(region)
+                groups.unreached.append(unreached)
+            groups.nodes[gid].append(node)
+
+    if root_mask == full:
+        return SearchResult(True, tree, 0, 0, 0, seconds=time.perf_counter() - t0)
+    file_nodes(np.array([0]))
+    B, K = cfg.batch, cfg.max_steps
+    it = 0
+    extensions = 0
+    while time.perf_counter() < deadline:
+        w = np.asarray(groups.weight)
+        m = min(len(w), cfg.groups_per_iter)
+        top = np.argpartition(-w, m - 1)[:m] if m < len(w) else np.arange(len(w))
+        # Share the batch among the chosen groups in proportion to their weight.
+        share = w[top] / w[top].sum()
+        gsel = top[rng.choice(m, size=B, p=share)]
+        parents = np.empty(B, dtype=np.int64)
+        targets = np.empty((B, 2))
+        explore = rng.random(B) < cfg.explore
+        for b, gid in enumerate(gsel.tolist()):
+            nodes = groups.nodes[gid]
+            parents[b] = nodes[rng.integers(len(nodes))]
+            if explore[b] or groups.first_goal[gid] < 0:
+                targets[b] = rng.uniform(lo, hi)
+            else:
+                wp = guide.waypoint(groups.region[gid], groups.first_goal[gid])
+                r = cfg.target_noise * np.sqrt(rng.random())
+                a = rng.uniform(0, 2 * np.pi)
+                targets[b] = wp + r * np.array([np.cos(a), np.sin(a)])
+        for gid in np.unique(gsel).tolist():
+            groups.weight[gid] *= cfg.discount ** int(np.sum(gsel == gid))
+        keys = jax.random.split(jax.random.fold_in(key, it), B)
+        out = steer_batch(sdf, robot_dev, tree.states[parents], targets.astype(np.float32),
+                          keys, cfg.steer, K)
+        states, controls, dts, steps = (np.asarray(x) for x in out[:4])
+        it += 1
+        extensions += B
+        hits = goal_hits(goals, states[:, 1:, :2].astype(np.float64))  # [B, K]
+        masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
+        ids = tree.add_chains(parents, states, controls, dts, steps, masks)
+        done = np.flatnonzero((masks == full) & (ids >= 0))
+        if len(done):
+            b, k = np.unravel_index(done[0], ids.shape) if ids.ndim > 1 else (done[0], 0)
+            node = int(ids.reshape(-1)[done[0]])
+            return SearchResult(True, tree, node, it, len(groups), seconds=time.perf_counter() - t0,
+                                extensions=extensions)
+        k = np.arange(K)[None, :]
+        file_mask = (ids >= 0) & (((k + 1) % cfg.file_every == 0) | (k == steps[:, None] - 1))
+        if file_mask.any():
+            file_nodes(ids[file_mask])
+    return SearchResult(False, tree, -1, it, len(groups), reason="time_limit",
+                        seconds=time.perf_counter() - t0, extensions=extensions)
+
+
+class RoadmapGuide:
+    """The DROMOS guide over a `Roadmap` (regions = roadmap vertices)."""
+
+    def __init__(self, roadmap, lookahead: float = 3.0):
+        self.rm = roadmap
+        self.lookahead = lookahead
+        self._wp: dict[tuple[int, int], np.ndarray] = {}
+        dist = roadmap.dist
+        self._fallback = None
+        if not np.all(np.isfinite(dist)):
+            # Where the roadmap is disconnected, straight-line distance times 2 stands in, so
+            # a tour still exists and the tree may yet find the way the roadmap missed.
+            eu = np.linalg.norm(roadmap.xy[None, :, :] - roadmap.xy[roadmap.goal_vertex][:, None, :],
+                                axis=-1)
+            self._dist = np.where(np.isfinite(dist), dist, 2.0 * eu + 1e3)
+        else:
+            self._dist = dist
+
+    def region(self, xy):
+        return self.rm.region(xy)
+
+    def start_costs(self, region: int) -> np.ndarray:
+        return self._dist[:, region]
+
+    def goal_distances(self) -> np.ndarray:
+        return self._dist[:, self.rm.goal_vertex].T.copy()
+
+    def waypoint(self, region: int, goal: int) -> np.ndarray:
+        wp = self._wp.get((region, goal))
+        if wp is None:
+            path = self.rm.path(region, goal)
+            xy = self.rm.xy[path]
+            if path[-1] != self.rm.goal_vertex[goal]:
+                wp = self.rm.xy[self.rm.goal_vertex[goal]]  # disconnected: head straight there
+            else:
+                seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+                along = np.concatenate([[0.0], np.cumsum(seg)])
+                k = int(np.searchsorted(along, self.lookahead))
+                wp = xy[min(k, len(xy) - 1)]
+            self._wp[(region, goal)] = wp
+        return wp
