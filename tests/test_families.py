@@ -119,7 +119,7 @@ def _independent_reachability(scene) -> bool:
     xx, yy = np.meshgrid(c, c)
     occ = points_in_obstacles(np.stack([xx.ravel(), yy.ravel()], 1), scene).reshape(n, n)
     r = (0.45 + cell * math.sqrt(0.5)) / cell
-    k = int(math.ceil(r))
+    k = math.ceil(r)
     oy, ox = np.mgrid[-k : k + 1, -k : k + 1]
     near = ndimage.binary_dilation(occ, structure=ox**2 + oy**2 <= r * r)
     free = ~near & (xx >= 0.45) & (xx <= 49.55) & (yy >= 0.45) & (yy <= 49.55)

@@ -32,6 +32,10 @@ from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid
 
 
+_LOG_1E10 = float(np.log(1e10))
+_LOG2 = float(np.log(2.0))
+
+
 class Guide(Protocol):
     """What the grouped search needs from a roadmap (DROMOS) or a memory map (MGMM)."""
 
@@ -82,6 +86,7 @@ class SearchResult:
     reason: str = ""
     seconds: float = 0.0
     extensions: int = 0
+    table: "_Groups | None" = None  # the group bookkeeping, for tests and pictures
 
 
 class _Groups:
@@ -90,7 +95,7 @@ class _Groups:
     def __init__(self):
         self.ids: dict[tuple[int, int], int] = {}
         self.nodes: list[list[int]] = []
-        self.weight: list[float] = []
+        self.log_weight: list[float] = []  # log of the published weight (no underflow)
         self.first_goal: list[int] = []
         self.region: list[int] = []
         self.unreached: list[int] = []
@@ -139,7 +144,9 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
                 gid = len(groups)
                 groups.ids[(region, unreached)] = gid
                 groups.nodes.append([])
-                groups.weight.append(1e10 / (max(cost, 1e-3) * 2.0 ** (1 + bin(unreached).count("1"))))
+                # log of 1e10 / (cost * 2^(1 + #unreached))
+                groups.log_weight.append(
+                    _LOG_1E10 - np.log(max(cost, 1e-3)) - _LOG2 * (1 + bin(unreached).count("1")))
                 groups.first_goal.append(order[0] if order else -1)
                 groups.region.append(region)
                 groups.unreached.append(unreached)
@@ -149,14 +156,16 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         return SearchResult(True, tree, 0, 0, 0, seconds=time.perf_counter() - t0)
     file_nodes(np.array([0]))
     B, K = cfg.batch, cfg.max_steps
+    log_discount = float(np.log(cfg.discount))
     it = 0
     extensions = 0
     while time.perf_counter() < deadline:
-        w = np.asarray(groups.weight)
-        m = min(len(w), cfg.groups_per_iter)
-        top = np.argpartition(-w, m - 1)[:m] if m < len(w) else np.arange(len(w))
+        lw = np.asarray(groups.log_weight)
+        m = min(len(lw), cfg.groups_per_iter)
+        top = np.argpartition(-lw, m - 1)[:m] if m < len(lw) else np.arange(len(lw))
         # Share the batch among the chosen groups in proportion to their weight.
-        share = w[top] / w[top].sum()
+        share = np.exp(lw[top] - lw[top].max())
+        share /= share.sum()
         gsel = top[rng.choice(m, size=B, p=share)]
         parents = np.empty(B, dtype=np.int64)
         targets = np.empty((B, 2))
@@ -171,8 +180,9 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
                 r = cfg.target_noise * np.sqrt(rng.random())
                 a = rng.uniform(0, 2 * np.pi)
                 targets[b] = wp + r * np.array([np.cos(a), np.sin(a)])
-        for gid in np.unique(gsel).tolist():
-            groups.weight[gid] *= cfg.discount ** int(np.sum(gsel == gid))
+        chosen, times = np.unique(gsel, return_counts=True)
+        for gid, n in zip(chosen.tolist(), times.tolist()):
+            groups.log_weight[gid] += n * log_discount
         keys = jax.random.split(jax.random.fold_in(key, it), B)
         out = steer_batch(sdf, robot_dev, tree.states[parents], targets.astype(np.float32),
                           keys, cfg.steer, K)
@@ -184,16 +194,15 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         ids = tree.add_chains(parents, states, controls, dts, steps, masks)
         done = np.flatnonzero((masks == full) & (ids >= 0))
         if len(done):
-            b, k = np.unravel_index(done[0], ids.shape) if ids.ndim > 1 else (done[0], 0)
             node = int(ids.reshape(-1)[done[0]])
             return SearchResult(True, tree, node, it, len(groups), seconds=time.perf_counter() - t0,
-                                extensions=extensions)
+                                extensions=extensions, table=groups)
         k = np.arange(K)[None, :]
         file_mask = (ids >= 0) & (((k + 1) % cfg.file_every == 0) | (k == steps[:, None] - 1))
         if file_mask.any():
             file_nodes(ids[file_mask])
     return SearchResult(False, tree, -1, it, len(groups), reason="time_limit",
-                        seconds=time.perf_counter() - t0, extensions=extensions)
+                        seconds=time.perf_counter() - t0, extensions=extensions, table=groups)
 
 
 class RoadmapGuide:

@@ -76,7 +76,7 @@ WORLD = 50.0
 BOUNDS = np.array([0.0, 0.0, WORLD, WORLD])
 GOAL_HALF = 1.0
 CELL = 0.1  # occupancy grid pixel (m)
-NPIX = int(round(WORLD / CELL))
+NPIX = round(WORLD / CELL)
 BUFFER_R = 0.2  # half thickness of the published polylines and rings
 ARC_STEP = math.pi / 32  # angular step of the published round caps, joins and ring slots
 RING_SLOTS = 64
@@ -99,7 +99,7 @@ DIGITS = 5  # vertices are rounded like the published files
 
 def _arc_points(c, r, a0, sweep, step=ARC_STEP) -> np.ndarray:
     """Points on the circle (c, r) from angle a0 over `sweep` (signed), both ends included."""
-    n = max(int(round(abs(sweep) / step)), 1)
+    n = max(round(abs(sweep) / step), 1)
     t = a0 + sweep * np.arange(n + 1) / n
     return np.asarray(c) + r * np.stack([np.cos(t), np.sin(t)], axis=1)
 
@@ -202,10 +202,10 @@ def raster_window(poly: np.ndarray, cell: float = CELL, npix: int = NPIX):
     Returns (i0, j0, mask bool[h, w]); row i is y = (i + 0.5) * cell, column j is x.
     """
     lo, hi = poly.min(axis=0), poly.max(axis=0)
-    i0 = max(int(math.ceil(lo[1] / cell - 0.5)), 0)
-    i1 = min(int(math.floor(hi[1] / cell - 0.5)), npix - 1)
-    j0 = max(int(math.ceil(lo[0] / cell - 0.5)), 0)
-    j1 = min(int(math.floor(hi[0] / cell - 0.5)), npix - 1)
+    i0 = max(math.ceil(lo[1] / cell - 0.5), 0)
+    i1 = min(math.floor(hi[1] / cell - 0.5), npix - 1)
+    j0 = max(math.ceil(lo[0] / cell - 0.5), 0)
+    j1 = min(math.floor(hi[0] / cell - 0.5), npix - 1)
     if i1 < i0 or j1 < j0:
         return i0, j0, np.zeros((0, 0), dtype=bool)
     yc = ((np.arange(i0, i1 + 1) + 0.5) * cell)[:, None]
@@ -248,7 +248,7 @@ def _dist_to_squares(pts: np.ndarray, centers: np.ndarray, half: float) -> np.nd
 # --------------------------------------------------------------------------- package data
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _family_data(name: str) -> dict:
     path = DATA_DIR / f"{name}.json"
     try:
@@ -364,7 +364,7 @@ class Family:
         names = list(clutter["classes"])
         probs = np.array([clutter["classes"][k]["p"] for k in names])
         n_obj = int(rng.choice(clutter["counts"]))
-        pad = int(math.ceil(max(c_pix, REACH_DILATION / CELL))) + 1
+        pad = math.ceil(max(c_pix, REACH_DILATION / CELL)) + 1
         for _ in range(n_obj):
             kind = names[int(rng.choice(len(names), p=probs / probs.sum()))]
             spec = clutter["classes"][kind]
@@ -485,7 +485,7 @@ def _draw_rings(rings: dict, grid_points: np.ndarray, clearance: float, rng) -> 
     return arcs
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _slot_samples(radius: float, r: float) -> np.ndarray:
     """f[64, S, 2] points covering each slot's band (two radii, five angles)."""
     t = (np.arange(RING_SLOTS)[:, None] + np.linspace(0, 1, 5)[None]) * ARC_STEP
@@ -517,7 +517,7 @@ def _runs(occ: np.ndarray) -> list[tuple[int, int]]:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _static_layers(name: str, grid: int) -> dict:
     """Rasters of the fixed walls (and goal squares) of a cell, computed once."""
     fam = Family(name)
@@ -564,13 +564,13 @@ def _reachable(near: np.ndarray, start, goals) -> bool:
     """Every goal square holds free pixels (obstacles dilated by the car's half-width) of
     a component under the start car (heading 0)."""
     free = ~near
-    m = int(math.ceil(CAR_HALF_WIDTH / CELL))
+    m = math.ceil(CAR_HALF_WIDTH / CELL)
     free[:m], free[-m:], free[:, :m], free[:, -m:] = False, False, False, False
     labels, _ = ndimage.label(free)
 
     def window(x0, x1, y0, y1):
-        j0, j1 = max(int(math.ceil(x0 / CELL - 0.5)), 0), min(int(x1 / CELL - 0.5), NPIX - 1)
-        i0, i1 = max(int(math.ceil(y0 / CELL - 0.5)), 0), min(int(y1 / CELL - 0.5), NPIX - 1)
+        j0, j1 = max(math.ceil(x0 / CELL - 0.5), 0), min(int(x1 / CELL - 0.5), NPIX - 1)
+        i0, i1 = max(math.ceil(y0 / CELL - 0.5), 0), min(int(y1 / CELL - 0.5), NPIX - 1)
         return labels[i0 : i1 + 1, j0 : j1 + 1]
 
     x, y = start
@@ -785,7 +785,7 @@ def extract_cell(root: Path, name: str, grid: int) -> dict:
     variants = [_read_polygons(folder / f"{i}.txt") for i in _indices(folder)]
     if not variants:
         raise MgmmError(f"{folder}: no published obstacle files")
-    key = lambda p: np.round(p, 6).tobytes()  # noqa: E731
+    key = lambda p: np.round(p, 6).tobytes()
     seen = collections.Counter(k for ps in variants for k in {key(p) for p in ps})
     walls = [p for p in variants[0] if seen[key(p)] == len(variants)]
     wall_keys = {key(p) for p in walls}

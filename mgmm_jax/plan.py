@@ -1,0 +1,99 @@
+"""`python -m mgmm_jax.plan`: plan one scene, write the solution and a picture.
+
+    python -m mgmm_jax.plan SCENE.json --planner dromos --robot car --seed 0 \
+        --out sol.json --png sol.png
+
+With no SCENE it plans the packaged example `maze-9-001` (a published instance). Prints one
+summary line. A bad scene or an invalid start gives exit code 2 and one clear line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+EXAMPLES = Path(__file__).resolve().parent / "data" / "examples"
+
+
+def _parser() -> argparse.ArgumentParser:
+    from mgmm_jax.planners import PLANNER_NAMES
+    from mgmm_jax.robots import ROBOT_NAMES
+
+    ap = argparse.ArgumentParser(prog="python -m mgmm_jax.plan", description=__doc__.split("\n")[0])
+    ap.add_argument("scene", nargs="?", help="mgmm-scene/1 file (default: the packaged "
+                    "example maze-9-001)")
+    ap.add_argument("--example", help="a packaged example scene by name: "
+                    + ", ".join(sorted(p.stem for p in EXAMPLES.glob("*.json"))))
+    ap.add_argument("--planner", default="dromos", choices=PLANNER_NAMES)
+    ap.add_argument("--robot", default="car", choices=ROBOT_NAMES)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--time-limit", type=float, default=10.0)
+    ap.add_argument("--out", help="write the mgmm-solution/1 file here")
+    ap.add_argument("--png", help="write a picture (tree, roadmap, tour, trajectory) here")
+    ap.add_argument("--warm", action="store_true",
+                    help="plan once first to compile, then time a second (warm) run")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from mgmm_jax.cache import enable_compilation_cache
+
+    enable_compilation_cache()
+    import numpy as np
+
+    from mgmm_jax.errors import MgmmError
+    from mgmm_jax.planners import plan
+    from mgmm_jax.world.scene import load_scene
+
+    if args.scene and args.example:
+        print("error: give a SCENE file or --example, not both", file=sys.stderr)
+        return 2
+    path = Path(args.scene) if args.scene else EXAMPLES / f"{args.example or 'maze-9-001'}.json"
+    try:
+        cold = None
+        if args.warm:
+            t = time.perf_counter()
+            plan(path, args.robot, args.planner, args.seed, args.time_limit)
+            cold = time.perf_counter() - t
+        sol, debug = plan(path, args.robot, args.planner, args.seed, args.time_limit,
+                          return_debug=True)
+        scene = load_scene(path)
+    except MgmmError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.out:
+        sol.save(args.out)
+    if args.png:
+        from mgmm_jax.robots import make_robot
+        from mgmm_jax.viz import render
+
+        tree = debug.get("tree")
+        rm = debug.get("roadmap")
+        tour = None
+        if sol.solved:
+            tour = np.concatenate([scene.start[None, :2], scene.goals[sol.goal_order, :2]])
+        render(args.png, scene, robot=make_robot(args.robot),
+               tree=(tree.states[: tree.size], tree.parent[: tree.size]) if tree else None,
+               roadmap=(rm.xy, rm.edges) if rm is not None else None,
+               trajectory=sol if sol.solved else None, tour=tour,
+               title=f"{scene.name}: {args.planner}, {args.robot}, "
+                     f"{'solved' if sol.solved else sol.reason}")
+    st = sol.stats
+    stages = " ".join(f"{k[5:]}={st[k]:.3f}" for k in
+                      ("time_sdf", "time_roadmap", "time_search", "time_verify") if k in st)
+    warm = f" (cold run {cold:.2f} s)" if cold is not None else ""
+    if sol.solved:
+        print(f"{scene.name} {args.planner} {args.robot} seed={args.seed}: solved, length "
+              f"{sol.length:.1f} m, {len(sol.dt)} steps, {sol.runtime_s:.3f} s{warm} [{stages}]"
+              f"{' -> ' + args.out if args.out else ''}{' ' + args.png if args.png else ''}")
+        return 0
+    print(f"{scene.name} {args.planner} {args.robot} seed={args.seed}: not solved "
+          f"({sol.reason}) after {sol.runtime_s:.2f} s [{stages}]")
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

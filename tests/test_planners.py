@@ -1,0 +1,139 @@
+"""Planners end to end: every result verifies, determinism, group bookkeeping, refusals,
+the command line, and a statistical success test on small scenes."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mgmm_jax as mg
+from mgmm_jax.planning.roadmap import build_roadmap
+from mgmm_jax.planning.search import RoadmapGuide, SearchConfig, grouped_search
+from mgmm_jax.planning.solution import load_solution, verify
+from mgmm_jax.world.scene import scene_from_json
+from mgmm_jax.world.sdf import scene_sdf
+
+from conftest import EXAMPLES
+
+SMALL = EXAMPLES / "random-4-000.json"
+
+
+@pytest.mark.parametrize("planner", mg.PLANNER_NAMES)
+@pytest.mark.parametrize("robot", mg.ROBOT_NAMES)
+def test_every_planner_and_robot(planner, robot):
+    sol = mg.plan(SMALL, robot, planner, seed=1, time_limit=8.0)
+    if sol.solved:
+        check = verify(mg.load_scene(SMALL), sol, mg.make_robot(robot), exact_only=True)
+        assert check.ok, check.reason
+        assert sol.goal_order and sorted(sol.goal_order) == [0, 1, 2]
+        for k in ("time_sdf", "time_search", "time_verify", "iterations", "tree_size"):
+            assert k in sol.stats
+    else:
+        assert sol.reason and len(sol.states) == 0
+    if planner == "dromos" and robot == "car":
+        assert sol.solved, sol.reason
+
+
+def test_solution_file_roundtrip(tmp_path, maze_scene):
+    sol = mg.plan(maze_scene, "car", "dromos", seed=2)
+    assert sol.solved
+    sol.save(tmp_path / "s.json")
+    again = load_solution(tmp_path / "s.json")
+    assert verify(maze_scene, again).ok
+    data = again.to_json()
+    assert data["format"] == "mgmm-solution/1" and len(data["states"]) == len(data["dt"]) + 1
+    # a tampered file fails verification with a reason
+    again.states[10, 0] += 0.5
+    bad = verify(maze_scene, again)
+    assert not bad.ok and "RK4" in bad.reason
+
+
+def test_determinism_by_seed(maze_scene):
+    a = mg.plan(maze_scene, "car", "dromos", seed=4)
+    b = mg.plan(maze_scene, "car", "dromos", seed=4)
+    assert a.solved and b.solved
+    np.testing.assert_array_equal(a.states, b.states)
+    assert a.goal_order == b.goal_order
+
+
+def test_group_bookkeeping_invariants(maze_scene):
+    robot = mg.make_robot("car")
+    sdf = scene_sdf(maze_scene)
+    rm = build_roadmap(maze_scene, sdf, robot, np.random.default_rng(0))
+    guide = RoadmapGuide(rm)
+    res = grouped_search(maze_scene, sdf, robot, guide, robot.start_state(maze_scene.start), 0,
+                         5.0, SearchConfig())
+    tree, g = res.tree, res.table
+    n = tree.size
+    assert np.all(tree.parent[1:n] < np.arange(1, n)) and tree.parent[0] == -1
+    full = (1 << maze_scene.n_goals) - 1
+    seen = set()
+    for gid, (region, unreached) in enumerate(zip(g.region, g.unreached)):
+        assert g.ids[(region, unreached)] == gid
+        nodes = np.asarray(g.nodes[gid])
+        assert len(nodes) and not (set(nodes.tolist()) & seen)  # groups partition the nodes
+        seen |= set(nodes.tolist())
+        np.testing.assert_array_equal(guide.region(tree.states[nodes, :2]), region)
+        np.testing.assert_array_equal(full & ~tree.reached[nodes], unreached)
+        assert np.isfinite(g.log_weight[gid])
+    # a child's reached set contains its parent's
+    p = tree.parent[1:n]
+    assert np.all((tree.reached[1:n] & tree.reached[p]) == tree.reached[p])
+    # every stored state is valid
+    sample = np.random.default_rng(0).choice(n, 500)
+    assert mg.is_valid_exact(maze_scene, robot, tree.states[sample]).all()
+
+
+def test_invalid_start_is_refused():
+    scene = scene_from_json({
+        "format": "mgmm-scene/1", "bounds": [0, 0, 20, 20],
+        "obstacles": [{"box": {"center": [5.5, 5.6], "half_extent": [2, 0.3]}}],
+        "goals": [{"center": [15, 15], "half_extent": [1, 1]}],
+        "start": {"state": [5.0, 5.0, 0, 0, 0]}})
+    with pytest.raises(mg.PlanningError, match="start state .* invalid for the car"):
+        mg.plan(scene, "car")
+
+
+def test_unsolvable_returns_reason():
+    scene = scene_from_json({
+        "format": "mgmm-scene/1", "bounds": [0, 0, 20, 20],
+        "obstacles": [{"polygon": [[10, 0], [11, 0], [11, 20], [10, 20]]}],
+        "goals": [{"center": [15, 10], "half_extent": [1, 1]}],
+        "start": {"state": [5.0, 10.0, 0, 0, 0]}})
+    sol = mg.plan(scene, "car", "dromos", time_limit=1.5)
+    assert not sol.solved and sol.reason == "time_limit" and sol.runtime_s < 3.0
+
+
+def test_cli_plans_and_writes(tmp_path):
+    out, png = tmp_path / "sol.json", tmp_path / "sol.png"
+    r = subprocess.run([sys.executable, "-m", "mgmm_jax.plan", str(SMALL), "--out", str(out),
+                        "--png", str(png)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "solved" in r.stdout and len(r.stdout.strip().splitlines()) == 1
+    assert verify(mg.load_scene(SMALL), load_solution(out)).ok
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_error_path(tmp_path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"format": "mgmm-scene/1", "bounds": [0, 0, 1]}')
+    r = subprocess.run([sys.executable, "-m", "mgmm_jax.plan", str(bad)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "bounds" in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_statistical_success_on_small_scenes(example_scenes):
+    """DROMOS with the car solves the small published examples from several seeds."""
+    scene = example_scenes["random-4-000"]
+    solved = [mg.plan(scene, "car", "dromos", seed=s, time_limit=10.0).solved for s in range(5)]
+    assert sum(solved) >= 5
+
+
+@pytest.mark.slow
+def test_statistical_success_all_examples(example_scenes):
+    results = [mg.plan(scene, "car", "dromos", seed=s, time_limit=10.0).solved
+               for scene in example_scenes.values() for s in range(5)]
+    assert np.mean(results) >= 0.9
