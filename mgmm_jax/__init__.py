@@ -20,6 +20,7 @@ from mgmm_jax.planning.solution import Solution, VerifyResult, load_solution, ve
 from mgmm_jax.planning.steer import SteerConfig, steer
 from mgmm_jax.robots import ROBOT_NAMES, Robot, make_robot, simulate
 from mgmm_jax.world.exact import is_valid_exact
+from mgmm_jax.world.families import make_family
 from mgmm_jax.world.published import convert_folder, load_published
 from mgmm_jax.world.scene import Box, Circle, Polygon, Scene, load_scene, save_scene
 from mgmm_jax.world.sdf import SdfGrid, build_sdf, is_valid
@@ -28,6 +29,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "PLANNER_NAMES",
+    "make_family",
     "make_planner",
     "plan",
     "ROBOT_NAMES",

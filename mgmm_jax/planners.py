@@ -48,10 +48,11 @@ def _dromos(scene, sdf, robot, start, seed, deadline, stats):
 def _sequential_rrt(scene, sdf, robot, start, seed, deadline, stats):
     res = sequential_rrt(scene, sdf, robot, start, seed, deadline, RRTConfig())
     stats.update(time_search=res.seconds, iterations=res.iterations, tree_size=res.tree_size,
-                 extensions=res.extensions, time_tours=res.tour_seconds)
+                 extensions=res.extensions, time_tours=res.tour_seconds, goals_done=res.goals_done)
+    debug = {"tree": res.tree}
     if not res.solved:
-        return None, res.reason, {}
-    return (res.states, res.controls, res.dt), "", {}
+        return None, res.reason, debug
+    return (res.states, res.controls, res.dt), "", debug
 
 
 PLANNERS = {"dromos": _dromos, "sequential-rrt": _sequential_rrt}

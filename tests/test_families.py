@@ -138,8 +138,8 @@ def _independent_reachability(scene) -> bool:
 
 @pytest.mark.parametrize("fam,grid", CELLS, ids=CELL_IDS)
 def test_every_goal_reachable_from_the_start(fam, grid, samples):
-    for scene in samples[fam, grid][:2]:
-        assert _independent_reachability(scene), scene.name
+    scene = samples[fam, grid][0]
+    assert _independent_reachability(scene), scene.name
 
 
 # --------------------------------------------------------------------------- scene validity

@@ -121,12 +121,13 @@ def test_matches_numpy_reference(maze_scene, robot_name):
 
     robot = mg.make_robot(robot_name)
     s, t = valid_starts(maze_scene, robot, 32, 4)
-    cfg = SteerConfig()
+    cfg = SteerConfig(reverse=0.3, slow_clearance=0.3)
     keys = jax.random.split(jax.random.PRNGKey(9), len(s))
-    bias, vcap = (np.asarray(x, np.float64) for x in jax.vmap(lambda k: jitter(cfg, k))(keys))
+    bias, vcap, sgn = (np.asarray(x, np.float64) for x in jax.vmap(lambda k: jitter(cfg, k))(keys))
+    assert (sgn < 0).any() and (sgn > 0).any()
     sdf = scene_sdf(maze_scene)
     got = steer_batch(sdf, robot, s.astype(np.float32), t.astype(np.float32), keys, cfg, K)
-    want = steer_numpy(sdf, robot, cfg, K, s, t, bias, vcap)
+    want = steer_numpy(sdf, robot, cfg, K, s, t, bias, vcap, sgn)
     steps_j, steps_n = np.asarray(got[3]), want[3]
     # float32 vs float64 may flip a borderline validity decision near the end; most agree
     same = steps_j == steps_n

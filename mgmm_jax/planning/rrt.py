@@ -38,7 +38,7 @@ class RRTConfig:
     file_every: int = 5
     # A random target is a direction to grow in, not a place to stop at: arrive only very
     # close, so an extension runs its full duration unless it meets an obstacle.
-    steer: SteerConfig = SteerConfig(arrive=0.3)
+    steer: SteerConfig = SteerConfig(arrive=0.3, slow_clearance=0.3)
 
 
 @dataclasses.dataclass
@@ -54,44 +54,36 @@ class RRTResult:
     seconds: float
     tour_seconds: float
     reason: str = ""
+    goals_done: int = 0
+    tree: MotionTree | None = None
 
 
 class _Candidates:
-    """Nearest-neighbour index over node positions: a KD-tree of the older nodes and brute
-    force over the recent ones, folded into the KD-tree once they pass `REBUILD`."""
-
-    REBUILD = 2048
+    """Nearest-neighbour index over node positions that grows cheaply: KD-trees over chunks
+    whose sizes follow a binary counter (two equal chunks merge into one), so an insertion
+    costs O(log n) amortized rebuilds and a query visits O(log n) trees."""
 
     def __init__(self, nodes: np.ndarray, xy: np.ndarray):
-        self.nodes = np.asarray(nodes, dtype=np.int64)
-        self.xy = np.asarray(xy, dtype=np.float64)
-        self.kd = cKDTree(self.xy)
-        self._new_nodes, self._new_xy = [], []
-        self.recent_nodes = np.zeros(0, dtype=np.int64)
-        self.recent_xy = np.zeros((0, 2))
+        self.chunks: list[tuple[np.ndarray, np.ndarray, cKDTree]] = []
+        self.add(nodes, xy)
 
     def add(self, nodes, xy):
-        self._new_nodes.append(np.asarray(nodes, dtype=np.int64))
-        self._new_xy.append(np.asarray(xy, dtype=np.float64))
-        self.recent_nodes = np.concatenate([self.recent_nodes, *self._new_nodes])
-        self.recent_xy = np.concatenate([self.recent_xy, *self._new_xy])
-        self._new_nodes, self._new_xy = [], []
-        if len(self.recent_nodes) > max(self.REBUILD, len(self.nodes) // 4):
-            self.nodes = np.concatenate([self.nodes, self.recent_nodes])
-            self.xy = np.concatenate([self.xy, self.recent_xy])
-            self.kd = cKDTree(self.xy)
-            self.recent_nodes = np.zeros(0, dtype=np.int64)
-            self.recent_xy = np.zeros((0, 2))
+        nodes = np.asarray(nodes, dtype=np.int64)
+        xy = np.asarray(xy, dtype=np.float64)
+        while self.chunks and len(self.chunks[-1][0]) <= len(nodes):
+            n0, x0, _ = self.chunks.pop()
+            nodes, xy = np.concatenate([n0, nodes]), np.concatenate([x0, xy])
+        self.chunks.append((nodes, xy, cKDTree(xy)))
 
     def nearest(self, q: np.ndarray) -> np.ndarray:
         """i64[M]: the tree node nearest to each query position f[M,2]."""
-        d, i = self.kd.query(q)
-        best = self.nodes[i]
-        if len(self.recent_nodes):
-            dr = np.sum((q[:, None, :] - self.recent_xy[None]) ** 2, axis=-1)
-            j = dr.argmin(axis=1)
-            better = dr[np.arange(len(q)), j] < d * d
-            best = np.where(better, self.recent_nodes[j], best)
+        best_d = np.full(len(q), np.inf)
+        best = np.zeros(len(q), dtype=np.int64)
+        for nodes, _, kd in self.chunks:
+            d, i = kd.query(q)
+            better = d < best_d
+            best_d = np.where(better, d, best_d)
+            best = np.where(better, nodes[i], best)
         return best
 
 
@@ -151,7 +143,7 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
     seconds = time.perf_counter() - t0
     if pending:
         return RRTResult(False, None, None, None, order, it, tree.size, extensions, seconds,
-                         tour_seconds, "time_limit")
+                         tour_seconds, "time_limit", n_goals - len(pending), tree)
     _, states, controls, dt = tree.path_to(root)
     return RRTResult(True, states, controls, dt, order, it, tree.size, extensions, seconds,
-                     tour_seconds)
+                     tour_seconds, "", n_goals, tree)

@@ -73,7 +73,7 @@ class SearchConfig:
     target_noise: float = 1.0
     discount: float = 0.95
     file_every: int = 5
-    steer: SteerConfig = SteerConfig()
+    steer: SteerConfig = SteerConfig(reverse=0.15)
 
 
 @dataclasses.dataclass

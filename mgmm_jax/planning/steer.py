@@ -45,6 +45,8 @@ class SteerConfig:
         kp, ki, kd: PID gains, used for both steering and speed (the seed's 10 / 0.1 / 0.1).
         jitter: per-extension random steering bias (rad) and speed cap spread, so repeated
             extensions of one node toward one target explore different motions.
+        reverse: probability that an extension drives backward toward its target (the
+            rear leads; a car facing a wall gets out this way).
     """
 
     dt: float = 0.1
@@ -57,24 +59,28 @@ class SteerConfig:
     ki: float = 0.1
     kd: float = 0.1
     jitter: float = 0.15
+    reverse: float = 0.0
 
 
-def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, bias, vcap, clear):
+def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, clear):
     """PID on steering angle and on speed. Returns (u f[2], integ f[2], err f[2], dist).
 
     `trig` is (cos, sin) of the heading, computed once per step by the caller; `clear` is
-    the state's certified clearance from the last validity check (no extra lookup).
+    the state's certified clearance from the last validity check (no extra lookup); `jit`
+    is the extension's (bias, vcap, sign), sign -1 driving backward.
     """
+    bias, vcap, sgn = jit
     d = target - s[:2]
     dist = jnp.sqrt(jnp.sum(d * d))
-    c, sn = trig
+    c, sn = sgn * trig[0], sgn * trig[1]  # the leading direction: front, or rear in reverse
     # One atan2 for the heading error: cross and dot of heading and direction to target.
     dot = c * d[0] + sn * d[1]
     alpha = jnp.arctan2(c * d[1] - sn * d[0], dot)
-    psi_des = jnp.clip(alpha + bias, -robot.psi_max, robot.psi_max)
+    # In reverse a positive steering angle turns the rear the other way: flip the sign.
+    psi_des = jnp.clip(sgn * (alpha + bias), -robot.psi_max, robot.psi_max)
     turn = jnp.maximum(dot / jnp.maximum(dist, 1e-6), 0.15)  # cos(alpha), no trig
     near = jnp.clip(clear / cfg.slow_clearance, cfg.min_speed_frac, 1.0) if cfg.slow_clearance else 1.0
-    v_des = robot.v_max * vcap * turn * near * jnp.minimum(1.0, dist / cfg.slow_radius)
+    v_des = sgn * robot.v_max * vcap * turn * near * jnp.minimum(1.0, dist / cfg.slow_radius)
     err = jnp.stack([psi_des - s[3], v_des - s[4]])
     integ = integ + err * cfg.dt
     deriv = (err - prev) / cfg.dt
@@ -101,11 +107,13 @@ def _step_clearance(sdf: SdfGrid, robot: Robot, centers, prev_centers):
 
 
 def jitter(cfg: SteerConfig, key):
-    """The per-extension steering bias (rad) and speed-cap factor drawn from `key`."""
-    kb, kv = jax.random.split(key)
+    """The per-extension steering bias (rad), speed-cap factor and direction (+1 forward,
+    -1 backward) drawn from `key`."""
+    kb, kv, kr = jax.random.split(key, 3)
     bias = cfg.jitter * jax.random.uniform(kb, (), minval=-1.0, maxval=1.0)
     vcap = 1.0 - cfg.jitter * 2.0 * jax.random.uniform(kv, ())
-    return bias, vcap
+    sgn = jnp.where(jax.random.uniform(kr, ()) < cfg.reverse, -1.0, 1.0)
+    return bias, vcap, sgn
 
 
 def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, state, target, key):
@@ -119,13 +127,12 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
     Returns:
         states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], reached bool[].
     """
-    bias, vcap = jitter(cfg, key)
+    jit = jitter(cfg, key)
     dt = jnp.float32(cfg.dt)
 
     def body(carry, _):
         s, trig, centers, clear, integ, prev, alive, steps, reached = carry
-        u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, bias, vcap,
-                                      clear)
+        u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, jit, clear)
         s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
         trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
         c_new = circle_centers(robot, s_new, trig0=trig_new)
@@ -154,7 +161,7 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
     zero = jnp.zeros(2, state.dtype)
     c0 = circle_centers(robot, state, trig0=trig0)
     clear0 = _step_clearance(sdf, robot, c0, c0)
-    _, _, err0, d0 = _control(robot, cfg, state, trig0, target, zero, zero, bias, vcap, clear0)
+    _, _, err0, d0 = _control(robot, cfg, state, trig0, target, zero, zero, jit, clear0)
     at_target = d0 <= cfg.arrive
     init = (
         state,

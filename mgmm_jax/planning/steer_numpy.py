@@ -29,12 +29,13 @@ def _lookup(values, origin, cell, pts):
 
 
 def steer_numpy(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, states,
-                targets, bias, vcap):
+                targets, bias, vcap, sgn=None):
     """Batched steering in NumPy.
 
     Args:
-        states: f[B,dx]; targets: f[B,2]; bias, vcap: f[B] the per-extension jitter (drawn
-            by the caller, so both implementations can be fed the same values).
+        states: f[B,dx]; targets: f[B,2]; bias, vcap, sgn: f[B] the per-extension jitter
+            (drawn by the caller, so both implementations can be fed the same values; sgn
+            -1 drives backward, default all forward).
 
     Returns:
         states f64[B,K+1,dx], controls f64[B,K,2], dt f64[B,K], steps i64[B], reached bool[B].
@@ -49,6 +50,7 @@ def steer_numpy(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, st
     tg = np.asarray(targets, dtype=np.float64)
     n = len(s)
     psi_lim, v_lim = float(rn.psi_max) - 1e-4, float(rn.v_max) - 1e-4
+    sgn = np.ones(n) if sgn is None else np.asarray(sgn, dtype=np.float64)
 
     def clearance(c_new, centers):
         sweep = SWEEP_FACTOR * np.linalg.norm(c_new - centers, axis=-1) + SWEEP_SLACK
@@ -64,13 +66,13 @@ def steer_numpy(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, st
     def control(s, integ, prev, clear):
         d = tg - s[:, :2]
         dist = np.hypot(d[:, 0], d[:, 1])
-        c, sn = np.cos(s[:, 2]), np.sin(s[:, 2])
+        c, sn = sgn * np.cos(s[:, 2]), sgn * np.sin(s[:, 2])
         dot = c * d[:, 0] + sn * d[:, 1]
         alpha = np.arctan2(c * d[:, 1] - sn * d[:, 0], dot)
-        psi_des = np.clip(alpha + bias, -float(rn.psi_max), float(rn.psi_max))
+        psi_des = np.clip(sgn * (alpha + bias), -float(rn.psi_max), float(rn.psi_max))
         turn = np.maximum(dot / np.maximum(dist, 1e-6), 0.15)
         near = np.clip(clear / cfg.slow_clearance, cfg.min_speed_frac, 1.0) if cfg.slow_clearance else 1.0
-        v_des = float(rn.v_max) * vcap * turn * near * np.minimum(1.0, dist / cfg.slow_radius)
+        v_des = sgn * float(rn.v_max) * vcap * turn * near * np.minimum(1.0, dist / cfg.slow_radius)
         e = np.stack([psi_des - s[:, 3], v_des - s[:, 4]], axis=1)
         integ = integ + e * cfg.dt
         raw = cfg.kp * e + cfg.ki * integ + cfg.kd * (e - prev) / cfg.dt

@@ -344,7 +344,6 @@ class Family:
         goals = np.delete(pts, si, axis=0)
         c_pix = self.clearance / CELL
         static = _static_layers(self.name, grid)
-        occ = static["occ"].copy()
         blocked = static["blocked"].copy()
         near = static["near"].copy()
         polys = list(static["walls"])
@@ -355,7 +354,6 @@ class Family:
             if arcs:
                 ring_occ = raster(arcs)
                 d = ndimage.distance_transform_edt(~ring_occ)
-                occ |= ring_occ
                 blocked |= d <= c_pix
                 near |= d <= REACH_DILATION / CELL
                 polys.extend(arcs)
@@ -385,7 +383,6 @@ class Family:
             poly, (i0, j0, m) = placed
             polys.append(poly)
             h, w = m.shape
-            occ[i0 : i0 + h, j0 : j0 + w] |= m
             a0, b0 = max(i0 - pad, 0), max(j0 - pad, 0)
             a1, b1 = min(i0 + h + pad, NPIX), min(j0 + w + pad, NPIX)
             win = np.zeros((a1 - a0, b1 - b0), dtype=bool)
