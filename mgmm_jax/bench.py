@@ -40,6 +40,8 @@ import traceback
 from collections import defaultdict, deque
 from pathlib import Path
 
+from mgmm_jax.cache import enable_compilation_cache  # every worker turns the cache on
+
 PLANNERS = ("dromos", "sequential-rrt")  # mgmm_jax.planners.PLANNER_NAMES, without importing jax
 ROBOTS = ("car", "snake")
 FAMILY_ORDER = ("random", "curve", "maze", "storage", "any")
@@ -62,31 +64,6 @@ _PUBLISHED_NAME = re.compile(r"(random|curve|maze|storage)-(4|9|16)-(\d+)")
 
 class BenchError(Exception):
     """A bad argument or input file: reported as one line, exit code 2."""
-
-
-# --------------------------------------------------------------------------- compilation cache
-
-
-def enable_compilation_cache(cache_dir=None) -> Path:
-    """Turn on JAX's persistent compilation cache for this process and return its folder.
-
-    The folder is `cache_dir`, else `$MGMM_JAX_CACHE`, else `~/.cache/mgmm_jax/jax`. Every
-    compiled kernel is cached (no minimum compile time or size), so a new process skips the
-    0.3-0.9 s per kernel shape. Call it before the first jitted call.
-    """
-    import jax
-
-    path = Path(cache_dir or os.environ.get("MGMM_JAX_CACHE")
-                or Path.home() / ".cache" / "mgmm_jax" / "jax").expanduser()
-    path.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    for name, value in (("jax_persistent_cache_min_compile_time_secs", 0.0),
-                        ("jax_persistent_cache_min_entry_size_bytes", -1)):
-        try:
-            jax.config.update(name, value)
-        except (AttributeError, KeyError, ValueError):  # an older jax without the option
-            pass
-    return path
 
 
 # --------------------------------------------------------------------------- tasks
@@ -871,6 +848,9 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"\n{ap.prog}: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `... --summary-only r.csv | head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

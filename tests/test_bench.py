@@ -147,7 +147,7 @@ def test_summary_medians_and_published_ratio(tmp_path):
          "runtime_s": "10", "warm": "1", "published_solved": "0"},
     ]
     bench._write_csv_atomic(path, rows)
-    line = [ln for ln in bench.summarize(path).splitlines() if ln.startswith("| maze")][0]
+    line = next(ln for ln in bench.summarize(path).splitlines() if ln.startswith("| maze"))
     cells = [c.strip() for c in line.strip("|").split("|")]
     # runs, solved %, pub solved %, length, pub length, ratio, warm, cold, pub time
     assert cells[4:13] == ["3", "66.7", "66.7", "100.0", "100.0", "1.000", "5.250", "9.000",
