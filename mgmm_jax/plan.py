@@ -10,11 +10,22 @@ summary line. A bad scene or an invalid start gives exit code 2 and one clear li
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
 EXAMPLES = Path(__file__).resolve().parent / "data" / "examples"
+
+
+def pin_to_one_core() -> None:
+    """Pin this process to one core before jax starts its thread pool (performance.md:
+    XLA's intra-op threads slow the small per-iteration calls on a 2-core machine)."""
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cores[0]})
+    except (AttributeError, OSError):
+        pass
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -34,11 +45,16 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--png", help="write a picture (tree, roadmap, tour, trajectory) here")
     ap.add_argument("--warm", action="store_true",
                     help="plan once first to compile, then time a second (warm) run")
+    ap.add_argument("--all-cores", action="store_true",
+                    help="let XLA use every core (by default the run is pinned to one core, "
+                    "which measured faster for the planner's small kernels on 2 cores)")
     return ap
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    if not args.all_cores:
+        pin_to_one_core()
     from mgmm_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()

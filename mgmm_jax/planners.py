@@ -55,6 +55,8 @@ def _sequential_rrt(scene, sdf, robot, start, seed, deadline, stats):
     return (res.states, res.controls, res.dt), "", debug
 
 
+VERIFY_RESERVE_S = 0.1
+
 PLANNERS = {"dromos": _dromos, "sequential-rrt": _sequential_rrt}
 PLANNER_NAMES = tuple(PLANNERS)
 
@@ -93,7 +95,8 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
     if not isinstance(scene, Scene):
         scene = load_scene(scene)
     robot = make_robot(robot) if isinstance(robot, str) else robot
-    deadline = t0 + time_limit
+    # Keep back a little of the limit for the exact verification of the result.
+    deadline = t0 + max(time_limit - VERIFY_RESERVE_S, 0.5 * time_limit)
     stats: dict = {"seed": seed, "time_limit": time_limit}
     start = robot.start_state(scene.start)
     if not is_valid_exact(scene, robot, start[None])[0]:

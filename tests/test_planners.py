@@ -137,3 +137,25 @@ def test_statistical_success_all_examples(example_scenes):
     results = [mg.plan(scene, "car", "dromos", seed=s, time_limit=10.0).solved
                for scene in example_scenes.values() for s in range(5)]
     assert np.mean(results) >= 0.9
+
+
+def test_provably_unreachable_goal_stops_early():
+    from mgmm_jax.world.reach import unreachable_goals
+
+    # goal 1 sits in a closed box: no planner can reach it
+    scene = scene_from_json({
+        "format": "mgmm-scene/1", "bounds": [0, 0, 30, 30],
+        "obstacles": [{"box": {"center": c, "half_extent": h}} for c, h in
+                      [([22, 18], [4, 0.3]), ([22, 26], [4, 0.3]), ([18, 22], [0.3, 4]),
+                       ([26, 22], [0.3, 4])]],
+        "goals": [{"center": [10, 20], "half_extent": [1, 1]},
+                  {"center": [22, 22], "half_extent": [1, 1]}],
+        "start": {"state": [5.0, 5.0, 0, 0, 0]}})
+    robot = mg.make_robot("car")
+    assert unreachable_goals(scene, scene_sdf(scene), robot) == [1]
+    for planner in mg.PLANNER_NAMES:
+        sol = mg.plan(scene, robot, planner, time_limit=10.0)
+        assert not sol.solved and sol.reason.startswith("unreachable_goal")
+        assert sol.runtime_s < 3.0
+    # an open scene has no unreachable goal
+    assert unreachable_goals(mg.load_scene(SMALL), scene_sdf(mg.load_scene(SMALL)), robot) == []

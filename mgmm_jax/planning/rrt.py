@@ -15,15 +15,18 @@ import dataclasses
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mgmm_jax.planning.search import goal_hits
+from mgmm_jax.planning.search import UNREACHABLE_CHECK_S
+from mgmm_jax.planning.solution import goal_mask
 from mgmm_jax.planning.steer import SteerConfig, steer_batch
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
+from mgmm_jax.world.reach import unreachable_goals
 from mgmm_jax.world.sdf import SdfGrid
 
 
@@ -100,8 +103,9 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
     centres = goals[:, :2]
     eu = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
     tours = make_tour_solver(eu)
+    goals32 = jnp.asarray(goals, dtype=jnp.float32)
     start_state = np.asarray(start_state, dtype=np.float32)
-    root_mask = int(goal_hits(goals, start_state[None, :2].astype(np.float64))[0])
+    root_mask = goal_mask(scene, start_state)
     order, _ = tours.tour(np.linalg.norm(centres - start_state[:2], axis=1), full & ~root_mask)
     tour_seconds = time.perf_counter() - t0
     tree = MotionTree(start_state, root_mask, capacity=8192)
@@ -110,7 +114,18 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
     root, it, extensions = 0, 0, 0
     pending = [g for g in order]
     cand = _Candidates(np.array([0]), start_state[None, :2])
+    check_at = t0 + UNREACHABLE_CHECK_S
+
+    def _unreachable(blocked):
+        return RRTResult(False, None, None, None, order, it, tree.size, extensions,
+                         time.perf_counter() - t0, tour_seconds, f"unreachable_goal {blocked}",
+                         n_goals - len(pending), tree)
     while pending and time.perf_counter() < deadline:
+        if check_at is not None and time.perf_counter() > check_at:
+            check_at = None
+            blocked = unreachable_goals(scene, sdf, robot)
+            if blocked:
+                return _unreachable(blocked)
         goal = pending[0]
         if tree.reached[root] >> goal & 1:
             pending.pop(0)
@@ -121,11 +136,10 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
         parents = cand.nearest(targets)
         keys = jax.random.split(jax.random.fold_in(key, it), B)
         out = steer_batch(sdf, robot_dev, tree.states[parents], targets.astype(np.float32),
-                          keys, cfg.steer, K)
-        states, controls, dts, steps = (np.asarray(x) for x in out[:4])
+                          keys, cfg.steer, K, goals32)
+        states, controls, dts, steps, _, hits = (np.asarray(x) for x in out)
         it += 1
         extensions += B
-        hits = goal_hits(goals, states[:, 1:, :2].astype(np.float64))
         masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
         ids = tree.add_chains(parents, states, controls, dts, steps, masks)
         got = np.flatnonzero(((masks >> goal) & 1).astype(bool).reshape(-1) & (ids.reshape(-1) >= 0))

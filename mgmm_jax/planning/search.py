@@ -22,16 +22,20 @@ import time
 from typing import Protocol
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from mgmm_jax.planning.solution import goal_mask
 from mgmm_jax.planning.steer import SteerConfig, steer_batch
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
+from mgmm_jax.world.reach import unreachable_goals
 from mgmm_jax.world.sdf import SdfGrid
 
 
+UNREACHABLE_CHECK_S = 1.0
 _LOG_1E10 = float(np.log(1e10))
 _LOG2 = float(np.log(2.0))
 
@@ -58,7 +62,9 @@ class SearchConfig:
         batch: extensions per host iteration (one steer call).
         max_steps: control steps per extension.
         groups_per_iter: at most this many groups share a batch.
-        explore: probability of a uniformly random target instead of a guide waypoint.
+        explore: probability of a random target near the node instead of a guide waypoint
+            (within `explore_radius`; local targets get a stuck node out where a target
+            across the map would only drive it into the nearest wall).
         target_noise: radius (m) of the disc around the waypoint the target is drawn in.
         discount: weight factor applied to a group each time it is selected.
         file_every: every k-th step of an extension (and its last) is filed into a group;
@@ -70,6 +76,7 @@ class SearchConfig:
     max_steps: int = 30
     groups_per_iter: int = 16
     explore: float = 0.1
+    explore_radius: float = 5.0
     target_noise: float = 1.0
     discount: float = 0.95
     file_every: int = 5
@@ -104,12 +111,6 @@ class _Groups:
         return len(self.nodes)
 
 
-def goal_hits(goals: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """i64[...] bitmask of the goal squares (f[G,4]) containing each position f[..., 2]."""
-    inside = np.all(np.abs(xy[..., None, :] - goals[:, :2]) <= goals[:, 2:], axis=-1)
-    return inside.astype(np.int64) @ (1 << np.arange(len(goals), dtype=np.int64))
-
-
 def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start_state,
                    seed: int, time_limit: float, cfg: SearchConfig = SearchConfig(),
                    deadline: float | None = None) -> SearchResult:
@@ -123,73 +124,100 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     n_goals = len(goals)
     full = (1 << n_goals) - 1
     tours = make_tour_solver(guide.goal_distances())
+    goals32 = jnp.asarray(goals, dtype=jnp.float32)
     lo, hi = scene.bounds[:2], scene.bounds[2:]
 
     start_state = np.asarray(start_state, dtype=np.float32)
-    root_mask = int(goal_hits(goals, start_state[None, :2].astype(np.float64))[0])
+    root_mask = goal_mask(scene, start_state)
     tree = MotionTree(start_state, root_mask, capacity=8192)
     groups = _Groups()
 
     def file_nodes(nodes: np.ndarray) -> None:
-        xy = tree.states[nodes, :2].astype(np.float64)
-        regions = guide.region(xy)
-        masks = tree.reached[nodes]
-        for node, region, mask in zip(nodes.tolist(), regions.tolist(), masks.tolist()):
-            unreached = full & ~mask
-            gid = groups.ids.get((region, unreached))
+        regions = guide.region(tree.states[nodes, :2].astype(np.float64))
+        unreached = full & ~tree.reached[nodes]
+        # One dictionary step per distinct (region, unreached) key, not per node.
+        keys, inverse = np.unique(regions.astype(np.int64) << n_goals | unreached,
+                                  return_inverse=True)
+        order = np.argsort(inverse, kind="stable")
+        bounds = np.searchsorted(inverse[order], np.arange(len(keys) + 1))
+        for k, key in enumerate(keys.tolist()):
+            region, unr = key >> n_goals, key & full
+            gid = groups.ids.get((region, unr))
             if gid is None:
-                order, cost = tours.tour(guide.start_costs(region), unreached)
+                tour, cost = tours.tour(guide.start_costs(region), unr)
                 if not np.isfinite(cost):
                     cost = 1e6  # the guide sees no way: keep the group, at the lowest weight
                 gid = len(groups)
-                groups.ids[(region, unreached)] = gid
+                groups.ids[(region, unr)] = gid
                 groups.nodes.append([])
                 # log of 1e10 / (cost * 2^(1 + #unreached))
                 groups.log_weight.append(
-                    _LOG_1E10 - np.log(max(cost, 1e-3)) - _LOG2 * (1 + bin(unreached).count("1")))
-                groups.first_goal.append(order[0] if order else -1)
+                    _LOG_1E10 - np.log(max(cost, 1e-3)) - _LOG2 * (1 + bin(unr).count("1")))
+                groups.first_goal.append(tour[0] if tour else -1)
                 groups.region.append(region)
-                groups.unreached.append(unreached)
-            groups.nodes[gid].append(node)
+                groups.unreached.append(unr)
+            groups.nodes[gid].extend(nodes[order[bounds[k]:bounds[k + 1]]].tolist())
 
     if root_mask == full:
         return SearchResult(True, tree, 0, 0, 0, seconds=time.perf_counter() - t0)
     file_nodes(np.array([0]))
     B, K = cfg.batch, cfg.max_steps
+    # A search still running after a second asks once whether a goal is provably out of
+    # reach (world/reach.py, ~10 ms); the fast majority of runs never pays for it.
+    check_at = t0 + UNREACHABLE_CHECK_S
+
+    def _unreachable(blocked):
+        return SearchResult(False, tree, -1, it, len(groups), reason=f"unreachable_goal {blocked}",
+                            seconds=time.perf_counter() - t0, extensions=extensions, table=groups)
+
     log_discount = float(np.log(cfg.discount))
     it = 0
     extensions = 0
     while time.perf_counter() < deadline:
+        if check_at is not None and time.perf_counter() > check_at:
+            check_at = None
+            blocked = unreachable_goals(scene, sdf, robot)
+            if blocked:
+                return _unreachable(blocked)
         lw = np.asarray(groups.log_weight)
         m = min(len(lw), cfg.groups_per_iter)
         top = np.argpartition(-lw, m - 1)[:m] if m < len(lw) else np.arange(len(lw))
         # Share the batch among the chosen groups in proportion to their weight.
         share = np.exp(lw[top] - lw[top].max())
         share /= share.sum()
-        gsel = top[rng.choice(m, size=B, p=share)]
+        counts = rng.multinomial(B, share)
         parents = np.empty(B, dtype=np.int64)
         targets = np.empty((B, 2))
-        explore = rng.random(B) < cfg.explore
-        for b, gid in enumerate(gsel.tolist()):
+        pos = 0
+        for gid, n in zip(top.tolist(), counts.tolist()):
+            if n == 0:
+                continue
             nodes = groups.nodes[gid]
-            parents[b] = nodes[rng.integers(len(nodes))]
-            if explore[b] or groups.first_goal[gid] < 0:
-                targets[b] = rng.uniform(lo, hi)
+            pick = rng.integers(len(nodes), size=n)
+            parents[pos:pos + n] = [nodes[i] for i in pick.tolist()]
+            goal = groups.first_goal[gid]
+            if goal >= 0:
+                wp = guide.waypoint(groups.region[gid], goal)
+                r = cfg.target_noise * np.sqrt(rng.random(n))
+                a = rng.uniform(0.0, 2.0 * np.pi, n)
+                targets[pos:pos + n] = wp + np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
             else:
-                wp = guide.waypoint(groups.region[gid], groups.first_goal[gid])
-                r = cfg.target_noise * np.sqrt(rng.random())
-                a = rng.uniform(0, 2 * np.pi)
-                targets[b] = wp + r * np.array([np.cos(a), np.sin(a)])
-        chosen, times = np.unique(gsel, return_counts=True)
-        for gid, n in zip(chosen.tolist(), times.tolist()):
+                targets[pos:pos + n] = rng.uniform(lo, hi, (n, 2))
             groups.log_weight[gid] += n * log_discount
+            pos += n
+        explore = rng.random(B) < cfg.explore
+        n_exp = int(explore.sum())
+        if n_exp:
+            r = cfg.explore_radius * np.sqrt(rng.random(n_exp))
+            a = rng.uniform(0.0, 2.0 * np.pi, n_exp)
+            local = tree.states[parents[explore], :2] + np.stack([r * np.cos(a), r * np.sin(a)], 1)
+            targets[explore] = np.clip(local, lo, hi)
         keys = jax.random.split(jax.random.fold_in(key, it), B)
         out = steer_batch(sdf, robot_dev, tree.states[parents], targets.astype(np.float32),
-                          keys, cfg.steer, K)
-        states, controls, dts, steps = (np.asarray(x) for x in out[:4])
+                          keys, cfg.steer, K, goals32)
+        states, controls, dts, steps, _, hits = (np.asarray(x) for x in out)
         it += 1
         extensions += B
-        hits = goal_hits(goals, states[:, 1:, :2].astype(np.float64))  # [B, K]
         masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
         ids = tree.add_chains(parents, states, controls, dts, steps, masks)
         done = np.flatnonzero((masks == full) & (ids >= 0))

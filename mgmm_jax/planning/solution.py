@@ -154,6 +154,12 @@ def goal_hits(scene: Scene, states) -> np.ndarray:
     return np.all(np.abs(xy - g[..., :2]) <= g[..., 2:], axis=-1)
 
 
+def goal_mask(scene: Scene, state) -> int:
+    """Bitmask of the goals whose square contains the state's reference point."""
+    return int(goal_hits(scene, np.asarray(state, dtype=np.float64)[None])[0] @
+               (1 << np.arange(scene.n_goals, dtype=np.int64)))
+
+
 @dataclasses.dataclass
 class VerifyResult:
     """Outcome of `verify`. `ok` is True when every check passed; `reason` says the first

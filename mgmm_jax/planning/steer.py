@@ -116,16 +116,20 @@ def jitter(cfg: SteerConfig, key):
     return bias, vcap, sgn
 
 
-def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, state, target, key):
+def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, state, target, key,
+              goals=None):
     """One extension (pure; vmapped by `steer_batch`).
 
     Args:
         state: f32[dx] start state (assumed valid).
         target: f32[2] target point.
         key: PRNG key for this extension's jitter.
+        goals: optional f32[G,4] goal squares (cx, cy, hx, hy), G <= 31.
 
     Returns:
-        states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], reached bool[].
+        states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], reached bool[], and
+        hits i32[K]: the bitmask of the goals containing each accepted step's position
+        (computed here so the host loop need not; 0 without goals or after the stop).
     """
     jit = jitter(cfg, key)
     dt = jnp.float32(cfg.dt)
@@ -142,7 +146,12 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
         arrived = ok & (jnp.sum(d_new * d_new) <= cfg.arrive * cfg.arrive)
         s = jnp.where(ok, s_new, s)
         centers = jnp.where(ok, c_new, centers)
-        out = (s, jnp.where(ok, u, 0.0), jnp.where(ok, dt, 0.0))
+        hit = jnp.int32(0)
+        if goals is not None:
+            # Squares shrunk by 1e-4 m: a float32 hit here is a hit in the float64 referee.
+            inside = jnp.all(jnp.abs(s_new[:2] - goals[:, :2]) <= goals[:, 2:] - 1e-4, axis=-1)
+            hit = jnp.where(ok, jnp.sum(inside.astype(jnp.int32) << jnp.arange(goals.shape[0])), 0)
+        out = (s, jnp.where(ok, u, 0.0), jnp.where(ok, dt, 0.0), hit)
         carry = (
             s,
             (jnp.where(ok, trig_new[0], trig[0]), jnp.where(ok, trig_new[1], trig[1])),
@@ -174,16 +183,16 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
         jnp.int32(0),
         at_target,
     )
-    carry, (states, controls, dts) = jax.lax.scan(body, init, None, length=max_steps)
+    carry, (states, controls, dts, hits) = jax.lax.scan(body, init, None, length=max_steps)
     states = jnp.concatenate([state[None], states], axis=0)
-    return states, controls, dts, carry[7], carry[8]
+    return states, controls, dts, carry[7], carry[8], hits
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))
 def steer_batch(sdf: SdfGrid, robot: Robot, states, targets, keys, cfg: SteerConfig,
-                max_steps: int):
+                max_steps: int, goals=None):
     """`steer_one` over a batch: states f32[B,dx], targets f32[B,2], keys [B] (jitted)."""
-    fn = functools.partial(steer_one, sdf, robot, cfg, max_steps)
+    fn = functools.partial(steer_one, sdf, robot, cfg, max_steps, goals=goals)
     return jax.vmap(fn)(states, targets, keys)
 
 
@@ -210,5 +219,5 @@ def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps:
         raise ValueError(f"{len(states)} states but {len(targets)} targets")
     keys = jax.random.split(jax.random.PRNGKey(seed), len(states))
     out = steer_batch(scene_sdf(scene), robot, states, targets, keys, cfg, int(max_steps))
-    names = ("states", "controls", "dt", "steps", "reached")
+    names = ("states", "controls", "dt", "steps", "reached", "hits")
     return {k: np.asarray(v) for k, v in zip(names, out)}
