@@ -159,3 +159,16 @@ def test_provably_unreachable_goal_stops_early():
         assert sol.runtime_s < 3.0
     # an open scene has no unreachable goal
     assert unreachable_goals(mg.load_scene(SMALL), scene_sdf(mg.load_scene(SMALL)), robot) == []
+
+
+def test_roadmap_guide_waypoints_match_a_path_walk(maze_scene):
+    robot = mg.make_robot("car")
+    rm = build_roadmap(maze_scene, scene_sdf(maze_scene), robot, np.random.default_rng(0))
+    guide = RoadmapGuide(rm, lookahead=3.0)
+    for v in np.random.default_rng(1).choice(len(rm.xy), 100):
+        for goal in range(maze_scene.n_goals):
+            path = rm.path(int(v), goal)
+            along = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(rm.xy[path], axis=0),
+                                                                   axis=1))])
+            want = path[min(int(np.searchsorted(along, 3.0)), len(path) - 1)]
+            np.testing.assert_array_equal(guide.waypoint(int(v), goal), rm.xy[want])

@@ -46,8 +46,8 @@ class Guide(Protocol):
     def region(self, xy: np.ndarray) -> np.ndarray:
         """i64[M] region (guide vertex) of each position f[M,2]."""
 
-    def start_costs(self, region: int) -> np.ndarray:
-        """f64[G] guide cost from a region to every goal."""
+    def start_costs(self, region) -> np.ndarray:
+        """f64[..., G] guide cost from a region (or an array of regions) to every goal."""
 
     def goal_distances(self) -> np.ndarray:
         """f64[G,G] guide cost between goals (the tour table's input)."""
@@ -140,22 +140,29 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
                                   return_inverse=True)
         order = np.argsort(inverse, kind="stable")
         bounds = np.searchsorted(inverse[order], np.arange(len(keys) + 1))
-        for k, key in enumerate(keys.tolist()):
-            region, unr = key >> n_goals, key & full
-            gid = groups.ids.get((region, unr))
-            if gid is None:
-                tour, cost = tours.tour(guide.start_costs(region), unr)
-                if not np.isfinite(cost):
-                    cost = 1e6  # the guide sees no way: keep the group, at the lowest weight
+        gids = np.array([groups.ids.get((k >> n_goals, k & full), -1) for k in keys.tolist()])
+        new = np.flatnonzero(gids < 0)
+        if len(new):
+            reg, unr = keys[new] >> n_goals, keys[new] & full
+            first, cost = tours.first_goals(guide.start_costs(reg), unr)
+            # The guide sees no way: keep the group, at the lowest weight.
+            cost = np.where(np.isfinite(cost), np.maximum(cost, 1e-3), 1e6)
+            n_unr = np.zeros(len(new))
+            for b in range(n_goals):
+                n_unr += (unr >> b) & 1
+            # log of the published weight 1e10 / (cost * 2^(1 + #unreached))
+            logw = _LOG_1E10 - np.log(cost) - _LOG2 * (1 + n_unr)
+            for q, k in enumerate(new.tolist()):
                 gid = len(groups)
-                groups.ids[(region, unr)] = gid
+                region, u = int(reg[q]), int(unr[q])
+                groups.ids[(region, u)] = gid
                 groups.nodes.append([])
-                # log of 1e10 / (cost * 2^(1 + #unreached))
-                groups.log_weight.append(
-                    _LOG_1E10 - np.log(max(cost, 1e-3)) - _LOG2 * (1 + bin(unr).count("1")))
-                groups.first_goal.append(tour[0] if tour else -1)
+                groups.log_weight.append(float(logw[q]))
+                groups.first_goal.append(int(first[q]))
                 groups.region.append(region)
-                groups.unreached.append(unr)
+                groups.unreached.append(u)
+                gids[k] = gid
+        for k, gid in enumerate(gids.tolist()):
             groups.nodes[gid].extend(nodes[order[bounds[k]:bounds[k + 1]]].tolist())
 
     if root_mask == full:
@@ -234,14 +241,18 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
 
 
 class RoadmapGuide:
-    """The DROMOS guide over a `Roadmap` (regions = roadmap vertices)."""
+    """The DROMOS guide over a `Roadmap` (regions = roadmap vertices).
+
+    The waypoint of a (region, goal) pair is the first vertex on the region's shortest
+    path to the goal that lies at least `lookahead` metres of path ahead (or the goal),
+    precomputed for every vertex and goal at once by pointer doubling over Dijkstra's
+    predecessor trees.
+    """
 
     def __init__(self, roadmap, lookahead: float = 3.0):
         self.rm = roadmap
         self.lookahead = lookahead
-        self._wp: dict[tuple[int, int], np.ndarray] = {}
         dist = roadmap.dist
-        self._fallback = None
         if not np.all(np.isfinite(dist)):
             # Where the roadmap is disconnected, straight-line distance times 2 stands in, so
             # a tour still exists and the tree may yet find the way the roadmap missed.
@@ -250,27 +261,42 @@ class RoadmapGuide:
             self._dist = np.where(np.isfinite(dist), dist, 2.0 * eu + 1e3)
         else:
             self._dist = dist
+        self._wp = self._waypoints(roadmap, lookahead)
+
+    @staticmethod
+    def _waypoints(rm, lookahead: float) -> np.ndarray:
+        """i64[G,V]: the waypoint vertex of every (goal, vertex)."""
+        n_goals, n = rm.dist.shape
+        verts = np.arange(n)
+        out = np.empty((n_goals, n), dtype=np.int64)
+        for g in range(n_goals):
+            d = rm.dist[g]
+            up = np.where(rm.pred[g] >= 0, rm.pred[g], verts)  # the root points to itself
+            jumps = [up]
+            while True:  # pointer doubling until every chain has reached its root
+                nxt = jumps[-1][jumps[-1]]
+                if np.array_equal(nxt, jumps[-1]):
+                    break
+                jumps.append(nxt)
+            # Climb to the last vertex less than `lookahead` ahead, then take one step more.
+            u = verts.copy()
+            for jump in reversed(jumps):
+                cand = jump[u]
+                closer = (d - d[cand]) < lookahead
+                u = np.where(closer, cand, u)
+            wp = up[u]
+            # Disconnected vertices head straight for the goal.
+            out[g] = np.where(np.isfinite(d), wp, rm.goal_vertex[g])
+        return out
 
     def region(self, xy):
         return self.rm.region(xy)
 
-    def start_costs(self, region: int) -> np.ndarray:
-        return self._dist[:, region]
+    def start_costs(self, region) -> np.ndarray:
+        return self._dist[:, region].T
 
     def goal_distances(self) -> np.ndarray:
         return self._dist[:, self.rm.goal_vertex].T.copy()
 
     def waypoint(self, region: int, goal: int) -> np.ndarray:
-        wp = self._wp.get((region, goal))
-        if wp is None:
-            path = self.rm.path(region, goal)
-            xy = self.rm.xy[path]
-            if path[-1] != self.rm.goal_vertex[goal]:
-                wp = self.rm.xy[self.rm.goal_vertex[goal]]  # disconnected: head straight there
-            else:
-                seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-                along = np.concatenate([[0.0], np.cumsum(seg)])
-                k = int(np.searchsorted(along, self.lookahead))
-                wp = xy[min(k, len(xy) - 1)]
-            self._wp[(region, goal)] = wp
-        return wp
+        return self.rm.xy[self._wp[goal, region]]

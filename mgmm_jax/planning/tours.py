@@ -166,6 +166,8 @@ class TourSolver(Protocol):
 
     def costs(self, start_costs: np.ndarray, masks: np.ndarray) -> np.ndarray: ...
 
+    def first_goals(self, start_costs: np.ndarray, masks: np.ndarray): ...
+
 
 class TourTable:
     """Exact open-tour table over all goal subsets (Held-Karp, suffix form).
@@ -290,6 +292,22 @@ class TourTable:
             order.append(nxt)
             j = nxt
         return order, total
+
+    def first_goals(self, start_costs: np.ndarray, masks: np.ndarray):
+        """The first goal and the cost of the optimal tour for many queries at once.
+
+        Args:
+            start_costs: float[M, G].
+            masks: int[M] nonzero bitmasks of unreached goals.
+
+        Returns:
+            (first int64[M], cost float64[M]); first is -1 where no tour is finite.
+        """
+        c = np.asarray(start_costs, dtype=np.float64).reshape(len(masks), self.num_goals)
+        vals = c + self.best[np.asarray(masks, dtype=np.int64)]
+        j = np.argmin(vals, axis=1)
+        cost = vals[np.arange(len(j)), j]
+        return np.where(np.isfinite(cost), j, -1), cost
 
     def costs(self, start_costs: np.ndarray, masks: np.ndarray) -> np.ndarray:
         """Vectorized :meth:`cost` for many queries.
@@ -635,6 +653,16 @@ class HeuristicTourSolver:
     def cost(self, start_costs: np.ndarray, unreached_mask: int) -> float:
         """Heuristic open-tour cost (an upper bound on the optimum)."""
         return self.tour(start_costs, unreached_mask)[1]
+
+    def first_goals(self, start_costs: np.ndarray, masks: np.ndarray):
+        """Per query, the first goal and cost of the heuristic tour (a loop of `tour`)."""
+        first = np.full(len(masks), -1, dtype=np.int64)
+        cost = np.full(len(masks), np.inf)
+        for q, (c, m) in enumerate(zip(np.asarray(start_costs), np.asarray(masks).tolist())):
+            order, cost[q] = self.tour(c, int(m))
+            if order and np.isfinite(cost[q]):
+                first[q] = order[0]
+        return first, cost
 
     def costs(self, start_costs: np.ndarray, masks: np.ndarray) -> np.ndarray:
         """:meth:`cost` for many queries (a loop; each query is a local search).
