@@ -181,7 +181,7 @@ def test_empty_scene_sdf():
     data = base_scene_json()
     data["obstacles"] = []
     sdf = build_sdf(scene_from_json(data))
-    assert np.all(np.asarray(sdf.values) == BAND)
+    np.testing.assert_allclose(np.asarray(sdf.values), BAND, rtol=1e-6)
 
 
 def random_states(robot, scene, n, rng):

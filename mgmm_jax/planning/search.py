@@ -72,7 +72,7 @@ class SearchConfig:
         steer: the steering kernel's settings.
     """
 
-    batch: int = 128
+    batch: int = 64
     max_steps: int = 30
     groups_per_iter: int = 16
     explore: float = 0.1
@@ -249,7 +249,7 @@ class RoadmapGuide:
     predecessor trees.
     """
 
-    def __init__(self, roadmap, lookahead: float = 3.0):
+    def __init__(self, roadmap, lookahead: float = 5.0):
         self.rm = roadmap
         self.lookahead = lookahead
         dist = roadmap.dist

@@ -13,10 +13,15 @@ of such a function on cells of side h; 1e-4 covers float32). A footprint circle 
 is therefore certainly free when `I(c) > r + error`, which is what `is_valid` tests. Scene
 bounds are tested analytically.
 
+How it is computed: the (tile, segment) pairs whose 8 x 8-node tile lies within BAND of the
+segment are evaluated in one jitted kernel and scatter-min'ed into the tiles; the sign comes
+from one scanline pass over all polygons. Measured on published 16-point scenes at h = 0.05
+(1088^2 nodes): 21-30 ms per scene, storage the dearest (2356 segments).
+
 Why not rasterize + `scipy.ndimage.distance_transform_edt`: measured on a curve-16 scene it
 took 57 ms at h = 0.1 and 175 ms at h = 0.05, and the raster adds up to h/sqrt(2) + h/8 to
-the error, which made the check refuse 7-10 % of free car states at h = 0.05. The exact band
-costs ~25 ms at h = 0.05 with half the error.
+the error, which made the check refuse 7-10 % of free car states at h = 0.05; the exact band
+has half the error at a fraction of the cost.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from mgmm_jax.robots.models import Robot, circle_centers
 from mgmm_jax.world.scene import Scene
 
 DEFAULT_CELL = 0.05
-BAND = 0.75  # metres; beyond this the grid holds BAND (enough for footprints + margins)
+BAND = 0.65  # metres; beyond this the grid holds BAND (enough for footprints + margins)
 _BUCKET = 64  # grid sides are rounded up to a multiple of this, so shapes stay few
 
 
@@ -75,7 +80,7 @@ def grid_geometry(bounds, cell: float, pad: float = 1.0):
     return origin, (int(n[1]), int(n[0]))
 
 
-_TILE = 16
+_TILE = 8  # nodes per tile side; grid sides are multiples of it
 
 
 def _segments(scene: Scene) -> np.ndarray:
@@ -138,25 +143,37 @@ def _tile_distances(tile_xy, segs, tile_id, cell, init):
 
 
 def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
-    """bool[H,W]: node strictly inside some polygon (even-odd scanline fill per polygon)."""
+    """bool[H,W]: node inside some polygon, by one scanline pass over all polygons.
+
+    Every polygon is taken counter-clockwise, so along a grid row the signed edge crossings
+    (+1 down, -1 up) sum, left to right, to the number of polygons containing the node;
+    overlapping polygons are handled and a single cumulative sum serves them all.
+    """
     h, w = shape
-    inside = np.zeros((h, w), dtype=bool)
+    rows, cols, signs = [], [], []
     for poly in scene.polygons:
-        r0 = max(int(np.ceil((poly[:, 1].min() - origin[1]) / cell)), 0)
-        r1 = min(int(np.floor((poly[:, 1].max() - origin[1]) / cell)) + 1, h)
-        if r1 <= r0:
-            continue
-        ys = origin[1] + cell * np.arange(r0, r1)
+        x, y = poly[:, 0], poly[:, 1]
+        if np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y) < 0:  # clockwise: flip
+            poly = poly[::-1]
         a, b = poly, np.roll(poly, -1, axis=0)
-        cross = (a[None, :, 1] > ys[:, None]) != (b[None, :, 1] > ys[:, None])
-        row, edge = np.nonzero(cross)
+        r0 = np.ceil((np.minimum(a[:, 1], b[:, 1]) - origin[1]) / cell).astype(np.int64)
+        r1 = np.ceil((np.maximum(a[:, 1], b[:, 1]) - origin[1]) / cell).astype(np.int64)
+        r0, r1 = np.clip(r0, 0, h), np.clip(r1, 0, h)
+        n = r1 - r0  # rows y_r with min <= y_r < max cross this edge (half-open: no double count)
+        edge = np.repeat(np.arange(len(a)), n)
+        row = r0[edge] + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+        yr = origin[1] + cell * row
         ya, yb = a[edge, 1], b[edge, 1]
-        x = a[edge, 0] + (ys[row] - ya) * (b[edge, 0] - a[edge, 0]) / (yb - ya)
-        col = np.clip(np.ceil((x - origin[0]) / cell).astype(int), 0, w)
-        toggles = np.bincount(row * (w + 1) + col, minlength=(r1 - r0) * (w + 1))
-        toggles = toggles.reshape(r1 - r0, w + 1)[:, :w].astype(np.int16)
-        inside[r0:r1] |= (np.cumsum(toggles, axis=1) & 1).astype(bool)
-    return inside
+        xc = a[edge, 0] + (yr - ya) * (b[edge, 0] - a[edge, 0]) / (yb - ya)
+        rows.append(row)
+        cols.append(np.clip(np.ceil((xc - origin[0]) / cell).astype(np.int64), 0, w))
+        signs.append(np.where(yb < ya, 1, -1))
+    if not rows:
+        return np.zeros((h, w), dtype=bool)
+    row, col, sign = np.concatenate(rows), np.concatenate(cols), np.concatenate(signs)
+    toggles = np.bincount(row * (w + 1) + col, weights=sign, minlength=h * (w + 1))
+    depth = np.cumsum(toggles.reshape(h, w + 1)[:, :w], axis=1)
+    return depth > 0.5
 
 
 def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> np.ndarray:
@@ -166,8 +183,9 @@ def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> np.nd
     n_tiles = tx * ty
     segs = _segments(scene)
     tile, seg = _tile_pairs(segs, origin, cell, (tx, ty))
-    # Pad the pair count to a power of two so few shapes are ever compiled.
-    n = max(256, 1 << int(np.ceil(np.log2(max(len(tile), 1)))))
+    # Pad the pair count to a bucket (4 per octave: at most 25 % padding) so that few
+    # shapes are ever compiled.
+    n = bucket_size(len(tile))
     tile_id = np.full(n, n_tiles, dtype=np.int32)
     tile_id[: len(tile)] = tile
     seg_arr = np.zeros((n, 2, 2), dtype=np.float32)
@@ -301,6 +319,14 @@ def is_valid(scene: Scene, robot: Robot, states) -> np.ndarray:
     single = states.ndim == 1
     out = certified_valid(scene_sdf(scene), robot, states.reshape(-1, robot.dx))
     return out[0] if single else out
+
+
+def bucket_size(n: int, minimum: int = 256) -> int:
+    """The smallest size >= n of the form k * 2^j with k in 4..8 (at least `minimum`)."""
+    if n <= minimum:
+        return minimum
+    step = 1 << max(int(n - 1).bit_length() - 3, 0)
+    return -(-n // step) * step
 
 
 def pad_pow2(x: np.ndarray, minimum: int = 64) -> np.ndarray:
