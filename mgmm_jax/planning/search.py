@@ -280,10 +280,11 @@ class RoadmapGuide:
                 jumps.append(nxt)
             # Climb to the last vertex less than `lookahead` ahead, then take one step more.
             u = verts.copy()
-            for jump in reversed(jumps):
-                cand = jump[u]
-                closer = (d - d[cand]) < lookahead
-                u = np.where(closer, cand, u)
+            with np.errstate(invalid="ignore"):  # inf - inf where disconnected: fixed below
+                for jump in reversed(jumps):
+                    cand = jump[u]
+                    closer = (d - d[cand]) < lookahead
+                    u = np.where(closer, cand, u)
             wp = up[u]
             # Disconnected vertices head straight for the goal.
             out[g] = np.where(np.isfinite(d), wp, rm.goal_vertex[g])
