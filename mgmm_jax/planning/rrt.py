@@ -33,15 +33,19 @@ from mgmm_jax.world.sdf import SdfGrid
 @dataclasses.dataclass(frozen=True)
 class RRTConfig:
     """Attributes: batch (extensions per steer call), max_steps (per extension), goal_bias,
-    file_every (every k-th step and the last become nearest-neighbour candidates)."""
+    neighbors and heading_weight (the parent is the best of the `neighbors` nearest nodes
+    by distance + heading_weight * (1 - cos(heading error))), file_every (every k-th step
+    and the last become nearest-neighbour candidates)."""
 
-    batch: int = 64
-    max_steps: int = 20
+    batch: int = 128
+    max_steps: int = 30
     goal_bias: float = 0.05
+    neighbors: int = 6
+    heading_weight: float = 1.5  # metres of distance one unit of (1 - cos) heading error costs
     file_every: int = 5
     # A random target is a direction to grow in, not a place to stop at: arrive only very
     # close, so an extension runs its full duration unless it meets an obstacle.
-    steer: SteerConfig = SteerConfig(arrive=0.3, slow_clearance=0.3)
+    steer: SteerConfig = SteerConfig(arrive=0.3, slow_clearance=0.3, reverse=0.15)
 
 
 @dataclasses.dataclass
@@ -78,16 +82,22 @@ class _Candidates:
             nodes, xy = np.concatenate([n0, nodes]), np.concatenate([x0, xy])
         self.chunks.append((nodes, xy, cKDTree(xy)))
 
-    def nearest(self, q: np.ndarray) -> np.ndarray:
-        """i64[M]: the tree node nearest to each query position f[M,2]."""
-        best_d = np.full(len(q), np.inf)
-        best = np.zeros(len(q), dtype=np.int64)
+    def nearest(self, q: np.ndarray, k: int = 1):
+        """The k tree nodes nearest to each query position f[M,2].
+
+        Returns:
+            (nodes i64[M,k], distances f64[M,k]), nearest first.
+        """
+        ds, ns = [], []
         for nodes, _, kd in self.chunks:
-            d, i = kd.query(q)
-            better = d < best_d
-            best_d = np.where(better, d, best_d)
-            best = np.where(better, nodes[i], best)
-        return best
+            kk = min(k, len(nodes))
+            d, i = kd.query(q, k=kk)
+            d, i = d.reshape(len(q), kk), i.reshape(len(q), kk)
+            ds.append(d)
+            ns.append(nodes[i])
+        d, n = np.concatenate(ds, axis=1), np.concatenate(ns, axis=1)
+        order = np.argsort(d, axis=1)[:, :k]
+        return np.take_along_axis(n, order, 1), np.take_along_axis(d, order, 1)
 
 
 def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: int,
@@ -133,7 +143,13 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
         targets = rng.uniform(lo, hi, (B, 2))
         bias = rng.random(B) < cfg.goal_bias
         targets[bias] = centres[goal]
-        parents = cand.nearest(targets)
+        # Among the k nearest nodes by position, prefer one already facing the target.
+        near, dist = cand.nearest(targets, cfg.neighbors)
+        to = targets[:, None, :] - tree.states[near, :2]
+        heading = tree.states[near, 2]
+        cos = (np.cos(heading) * to[..., 0] + np.sin(heading) * to[..., 1]) / np.maximum(dist, 1e-9)
+        score = dist + cfg.heading_weight * (1.0 - cos)
+        parents = near[np.arange(B), np.argmin(score, axis=1)]
         keys = jax.random.split(jax.random.fold_in(key, it), B)
         out = steer_batch(sdf, robot_dev, tree.states[parents], targets.astype(np.float32),
                           keys, cfg.steer, K, goals32)

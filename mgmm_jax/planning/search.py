@@ -80,7 +80,7 @@ class SearchConfig:
     target_noise: float = 1.0
     discount: float = 0.95
     file_every: int = 5
-    steer: SteerConfig = SteerConfig(reverse=0.15)
+    steer: SteerConfig = SteerConfig(reverse=0.15, slow_clearance=0.2)
 
 
 @dataclasses.dataclass
