@@ -30,7 +30,7 @@ def _dromos(scene, sdf, robot, start, seed, deadline, stats):
     t = time.perf_counter()
     rm = build_roadmap(scene, sdf, robot, np.random.default_rng(seed), RoadmapConfig())
     stats["time_roadmap"] = time.perf_counter() - t
-    stats["roadmap_edges"] = int(len(rm.edges))
+    stats["roadmap_edges"] = len(rm.edges)
     t = time.perf_counter()
     guide = RoadmapGuide(rm)
     stats["time_tours"] = time.perf_counter() - t

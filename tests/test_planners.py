@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import EXAMPLES
 
 import mgmm_jax as mg
 from mgmm_jax.planning.roadmap import build_roadmap
@@ -13,8 +14,6 @@ from mgmm_jax.planning.search import RoadmapGuide, SearchConfig, grouped_search
 from mgmm_jax.planning.solution import load_solution, verify
 from mgmm_jax.world.scene import scene_from_json
 from mgmm_jax.world.sdf import scene_sdf
-
-from conftest import EXAMPLES
 
 SMALL = EXAMPLES / "random-4-000.json"
 

@@ -1,7 +1,6 @@
 """Scenes: io, every rejection of formats.md, the published importer, SDF values,
 conservativeness of the fast check against exact geometry."""
 
-import copy
 import json
 import math
 
@@ -13,8 +12,8 @@ from mgmm_jax.world.published import (
     convert_folder,
     goal_points,
     load_published_instance,
-    main as convert_main,
 )
+from mgmm_jax.world.published import main as convert_main
 from mgmm_jax.world.scene import scene_from_json
 from mgmm_jax.world.sdf import BAND, build_sdf, grid_error, sdf_lookup
 

@@ -25,8 +25,8 @@ from mgmm_jax.planning.steer import SteerConfig, steer_batch
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
-from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.reach import unreachable_goals
+from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid
 
 

@@ -30,10 +30,9 @@ from mgmm_jax.planning.steer import SteerConfig, steer_batch
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
-from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.reach import unreachable_goals
+from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid
-
 
 UNREACHABLE_CHECK_S = 1.0
 _LOG_1E10 = float(np.log(1e10))
@@ -93,7 +92,7 @@ class SearchResult:
     reason: str = ""
     seconds: float = 0.0
     extensions: int = 0
-    table: "_Groups | None" = None  # the group bookkeeping, for tests and pictures
+    table: _Groups | None = None  # the group bookkeeping, for tests and pictures
 
 
 class _Groups:

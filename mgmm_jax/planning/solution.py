@@ -67,7 +67,7 @@ class Solution:
 
     @classmethod
     def unsolved(cls, scene: str, planner: str, robot: str, reason: str, runtime_s: float,
-                 dx: int = 5, **stats) -> "Solution":
+                 dx: int = 5, **stats) -> Solution:
         return cls(scene, planner, robot, False, np.zeros((0, dx)), np.zeros((0, 2)),
                    np.zeros(0), [], [], 0.0, runtime_s, {"reason": reason, **stats})
 

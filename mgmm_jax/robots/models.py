@@ -68,13 +68,13 @@ class Robot:
     def n_circles(self) -> int:
         return int(self.circle_offsets.shape[0])
 
-    def to_numpy(self) -> "Robot":
+    def to_numpy(self) -> Robot:
         """The same robot with numpy leaves (float64), for the float64 (xp=np) paths."""
         return jax.tree_util.tree_map(
             lambda x: np.asarray(x, np.float64 if np.issubdtype(np.asarray(x).dtype, np.floating)
                                  else np.asarray(x).dtype), self)
 
-    def to_device(self) -> "Robot":
+    def to_device(self) -> Robot:
         """The same robot with device (float32) leaves: pass this to jitted kernels in a
         hot loop so the leaves are not converted on every call."""
         return jax.tree_util.tree_map(jnp.asarray, self)
@@ -120,7 +120,7 @@ def _make(name: str, n_trailers: int, wheelbase: float, link: float, rect, cover
     ]
     self_pairs = np.asarray(pairs, dtype=np.int32).reshape(-1, 2)
     # Leaves are float64 numpy: exact for the float64 referee; jit casts them to float32.
-    f32 = lambda x: np.asarray(x, dtype=np.float64)  # noqa: E731
+    f32 = lambda x: np.asarray(x, dtype=np.float64)
     return Robot(
         name=name,
         n_trailers=n_trailers,

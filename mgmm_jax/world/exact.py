@@ -17,7 +17,6 @@ import pymunk
 from mgmm_jax.robots.models import Robot, body_corners
 from mgmm_jax.world.scene import Scene, points_in_obstacles
 
-
 _IDENTITY = pymunk.Transform.identity()
 
 
@@ -75,7 +74,7 @@ def rects_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return ~separated
 
 
-_WORLDS: "weakref.WeakKeyDictionary[Scene, ExactWorld]" = weakref.WeakKeyDictionary()
+_WORLDS: weakref.WeakKeyDictionary[Scene, ExactWorld] = weakref.WeakKeyDictionary()
 
 
 def exact_world(scene: Scene) -> ExactWorld:

@@ -218,7 +218,7 @@ def build_sdf(scene: Scene, cell: float = DEFAULT_CELL) -> SdfGrid:
     )
 
 
-_SDF_CACHE: "weakref.WeakKeyDictionary[Scene, dict]" = weakref.WeakKeyDictionary()
+_SDF_CACHE: weakref.WeakKeyDictionary[Scene, dict] = weakref.WeakKeyDictionary()
 
 
 def scene_sdf(scene: Scene, cell: float = DEFAULT_CELL) -> SdfGrid:
