@@ -226,3 +226,16 @@ def test_exact_check_known_cases():
     straight = [5.0, 5.0, 0.0, 0, 0, 0.0, 0.0, 0.0]
     assert mg.is_valid_exact(scene, snake, np.array([folded, straight])).tolist() == [False, True]
     assert mg.is_valid(scene, snake, np.array([folded, straight])).tolist() == [False, True]
+
+
+@pytest.mark.parametrize("family", ["random", "curve", "maze", "storage"])
+def test_fast_check_is_conservative_on_generated_families(family):
+    scene = mg.make_family(family).sample(3, 11)
+    rng = np.random.default_rng(8)
+    for name in mg.ROBOT_NAMES:
+        robot = mg.make_robot(name)
+        s = random_states(robot, scene, 2000, rng)
+        fast = mg.is_valid(scene, robot, s)
+        exact = mg.is_valid_exact(scene, robot, s)
+        assert not np.any(fast & ~exact)
+        assert np.sum(~fast & exact) <= 0.05 * exact.sum()
