@@ -1,0 +1,22 @@
+"""Every notebook's code cells run top to bottom (without a Jupyter kernel)."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_runs(path):
+    cells = json.loads(path.read_text())["cells"]
+    code = [("".join(c["source"])) for c in cells if c["cell_type"] == "code"]
+    assert code, f"{path.name} has no code"
+    env: dict = {"__name__": "__notebook__"}
+    for k, src in enumerate(code):
+        exec(compile(src, f"{path.name}[cell {k}]", "exec"), env)  # noqa: S102
+
+
+def test_there_are_notebooks():
+    assert NOTEBOOKS
