@@ -19,6 +19,7 @@ from mgmm_jax.errors import MgmmError, PlanningError
 from mgmm_jax.planning.roadmap import RoadmapConfig, build_roadmap
 from mgmm_jax.planning.rrt import RRTConfig, sequential_rrt
 from mgmm_jax.planning.search import RoadmapGuide, SearchConfig, grouped_search
+from mgmm_jax.planning.steer import MAX_GOALS
 from mgmm_jax.planning.solution import Solution, goal_hits, path_length, verify
 from mgmm_jax.robots.models import Robot, make_robot
 from mgmm_jax.world.exact import is_valid_exact
@@ -98,6 +99,9 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
     # Keep back a little of the limit for the exact verification of the result.
     deadline = t0 + max(time_limit - VERIFY_RESERVE_S, 0.5 * time_limit)
     stats: dict = {"seed": seed, "time_limit": time_limit}
+    if scene.n_goals > MAX_GOALS:
+        raise PlanningError(f"scene {scene.name!r} has {scene.n_goals} goals; the planners "
+                            f"handle at most {MAX_GOALS}")
     start = robot.start_state(scene.start)
     if not is_valid_exact(scene, robot, start[None])[0]:
         raise PlanningError(

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 
 from mgmm_jax.planning.search import UNREACHABLE_CHECK_S
 from mgmm_jax.planning.solution import goal_mask
-from mgmm_jax.planning.steer import SteerConfig, steer_batch
+from mgmm_jax.planning.steer import SteerConfig, pad_goals, steer_batch
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
@@ -113,7 +113,7 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
     centres = goals[:, :2]
     eu = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
     tours = make_tour_solver(eu)
-    goals32 = jnp.asarray(goals, dtype=jnp.float32)
+    goals32 = jnp.asarray(pad_goals(goals))
     start_state = np.asarray(start_state, dtype=np.float32)
     root_mask = goal_mask(scene, start_state)
     order, _ = tours.tour(np.linalg.norm(centres - start_state[:2], axis=1), full & ~root_mask)

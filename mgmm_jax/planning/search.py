@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mgmm_jax.planning.solution import goal_mask
-from mgmm_jax.planning.steer import SteerConfig, steer_batch
+from mgmm_jax.planning.steer import SteerConfig, pad_goals, steer_batch
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
@@ -123,7 +123,7 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     n_goals = len(goals)
     full = (1 << n_goals) - 1
     tours = make_tour_solver(guide.goal_distances())
-    goals32 = jnp.asarray(goals, dtype=jnp.float32)
+    goals32 = jnp.asarray(pad_goals(goals))
     lo, hi = scene.bounds[:2], scene.bounds[2:]
 
     start_state = np.asarray(start_state, dtype=np.float32)

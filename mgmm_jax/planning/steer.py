@@ -106,6 +106,20 @@ def _step_clearance(sdf: SdfGrid, robot: Robot, centers, prev_centers):
     return clear
 
 
+MAX_GOALS = 31  # goal bitmasks are int32
+
+
+def pad_goals(goals) -> np.ndarray:
+    """Goal squares f[G,4] padded to 16 (or 31) rows with squares that nothing can enter,
+    so one compiled kernel serves every goal count of a bucket."""
+    goals = np.asarray(goals, dtype=np.float32).reshape(-1, 4)
+    if len(goals) > MAX_GOALS:
+        raise ValueError(f"{len(goals)} goals; the steering kernel handles at most {MAX_GOALS}")
+    n = 16 if len(goals) <= 16 else MAX_GOALS
+    pad = np.tile(np.array([[-1e9, -1e9, 0.0, 0.0]], dtype=np.float32), (n - len(goals), 1))
+    return np.concatenate([goals, pad])
+
+
 def jitter(cfg: SteerConfig, key):
     """The per-extension steering bias (rad), speed-cap factor and direction (+1 forward,
     -1 backward) drawn from `key`."""
