@@ -24,7 +24,7 @@ from mgmm_jax.errors import SolutionError
 from mgmm_jax.robots.models import Robot, make_robot, rk4
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene, write_json_atomic
-from mgmm_jax.world.sdf import certified_valid, scene_sdf
+from mgmm_jax.world.sdf import certify, scene_sdf
 
 SOLUTION_FORMAT = "mgmm-solution/1"
 MAX_DT = 0.2
@@ -231,11 +231,14 @@ def verify(scene: Scene, solution: Solution, robot: Robot | None = None,
     # The grid certifies most states; pymunk decides the rest exactly.
     if exact_only:
         todo = np.arange(len(check))
+        body_free = None
     else:
-        certified = certified_valid(scene_sdf(scene), robot, check)
+        certified, body_free = certify(scene_sdf(scene), robot, check)
         todo = np.flatnonzero(~certified)
+        body_free = body_free[todo]
     if len(todo):
-        exact = is_valid_exact(scene, robot, check[todo])
+        # Bodies the grid proves clear skip pymunk; the rest is decided exactly.
+        exact = is_valid_exact(scene, robot, check[todo], known_free=body_free)
         if not exact.all():
             k = todo[np.flatnonzero(~exact)[0]]
             step, j = (0, 0) if k == 0 else divmod(k - 1, SUBSTEPS)

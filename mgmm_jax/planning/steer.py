@@ -24,7 +24,7 @@ import numpy as np
 
 from mgmm_jax.robots.models import Robot, circle_centers, rk4
 from mgmm_jax.world.scene import Scene
-from mgmm_jax.world.sdf import SdfGrid, circle_clearance, scene_sdf, self_clearance
+from mgmm_jax.world.sdf import SdfGrid, circle_clearance, pair_sum, scene_sdf, self_clearance
 
 SWEEP_FACTOR = 0.51  # of the chord between checks (see the module docstring)
 SWEEP_SLACK = 0.005  # metres
@@ -101,7 +101,7 @@ def _step_clearance(sdf: SdfGrid, robot: Robot, centers, prev_centers):
     sweep = SWEEP_FACTOR * chord + SWEEP_SLACK
     clear = jnp.min(circle_clearance(sdf, robot, centers) - sweep)
     if robot.self_pairs.shape[0]:
-        pair_sweep = sweep[robot.self_pairs[:, 0]] + sweep[robot.self_pairs[:, 1]]
+        pair_sweep = pair_sum(robot, sweep)
         clear = jnp.minimum(clear, jnp.min(self_clearance(robot, centers) - pair_sweep))
     return clear
 

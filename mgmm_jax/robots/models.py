@@ -112,11 +112,15 @@ def _make(name: str, n_trailers: int, wheelbase: float, link: float, rect, cover
     nb = 1 + n_trailers
     circle_offsets = np.tile(offsets, (nb, 1))
     circle_body = np.repeat(np.arange(nb), len(offsets))
+    # Body pair by body pair (i < j - 1), then circle by circle: the order in which
+    # world/sdf.py's self_clearance lays its static slices out.
+    per = len(offsets)
     pairs = [
-        (p, q)
-        for p in range(len(circle_body))
-        for q in range(p + 1, len(circle_body))
-        if circle_body[q] - circle_body[p] >= 2
+        (i * per + p, j * per + q)
+        for i in range(nb)
+        for j in range(i + 2, nb)
+        for p in range(per)
+        for q in range(per)
     ]
     self_pairs = np.asarray(pairs, dtype=np.int32).reshape(-1, 2)
     # Leaves are float64 numpy: exact for the float64 referee; jit casts them to float32.

@@ -84,12 +84,15 @@ def exact_world(scene: Scene) -> ExactWorld:
     return _WORLDS[scene]
 
 
-def is_valid_exact(scene: Scene, robot: Robot, states) -> np.ndarray:
+def is_valid_exact(scene: Scene, robot: Robot, states, known_free=None) -> np.ndarray:
     """Exact validity (formats.md): speed and steering bounds, bodies inside the bounds,
     no body touching an obstacle, no overlap of snake bodies |i - j| >= 2.
 
     Args:
         states: f[B, dx] (or f[dx]).
+        known_free: optional bool[B, NB], bodies already proven inside the bounds and clear
+            of obstacles (by the certified SDF bound); they skip the pymunk query. The
+            speed, steering and self-overlap tests always run.
 
     Returns:
         bool[B] (numpy).
@@ -106,8 +109,10 @@ def is_valid_exact(scene: Scene, robot: Robot, states) -> np.ndarray:
         for j in range(i + 2, nb):
             ok &= ~rects_overlap(corners[:, i], corners[:, j])
     world = exact_world(scene)
-    idx = np.flatnonzero(ok)
-    if len(idx):
-        free = world.bodies_free(corners[idx].reshape(-1, 4, 2)).reshape(len(idx), nb)
-        ok[idx] = free.all(axis=1)
+    todo = ok[:, None] & ~(np.zeros((len(ok), nb), bool) if known_free is None
+                           else np.asarray(known_free, bool).reshape(len(ok), nb))
+    b, k = np.nonzero(todo)
+    if len(b):
+        free = world.bodies_free(corners[b, k])
+        ok[b[~free]] = False
     return ok[0] if single else ok

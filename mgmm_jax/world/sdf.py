@@ -280,11 +280,32 @@ def circle_clearance(sdf: SdfGrid, robot: Robot, centers):
     return jnp.minimum(obst, walls)
 
 
+def body_pair_slices(robot: Robot) -> list[tuple[slice, slice]]:
+    """Circle slices (body i, body j) of every body pair |i - j| >= 2, in the order of
+    `robot.self_pairs`. Circles are stored body by body, so static slices and an all-pairs
+    broadcast replace a gather of index pairs (which lowered ~20x slower on XLA:CPU)."""
+    nb = robot.n_bodies
+    per = robot.n_circles // nb
+    return [(slice(i * per, (i + 1) * per), slice(j * per, (j + 1) * per))
+            for i in range(nb) for j in range(i + 2, nb)]
+
+
 def self_clearance(robot: Robot, centers):
-    """Clearance of the circle pairs of non-adjacent bodies: f32[..., Q] (Q = 0 for the car)."""
-    p = centers[..., robot.self_pairs[:, 0], :]
-    q = centers[..., robot.self_pairs[:, 1], :]
-    return jnp.sqrt(jnp.sum((p - q) ** 2, axis=-1)) - 2.0 * robot.circle_radius
+    """Clearance between the circles of non-adjacent bodies: f32[..., Q] (Q = 0: the car)."""
+    out = []
+    for si, sj in body_pair_slices(robot):
+        d = jnp.sqrt(jnp.sum((centers[..., si, None, :] - centers[..., None, sj, :]) ** 2, -1))
+        out.append(d.reshape(*d.shape[:-2], -1))
+    if not out:
+        return jnp.zeros(centers.shape[:-2] + (0,), centers.dtype)
+    return jnp.concatenate(out, axis=-1) - 2.0 * robot.circle_radius
+
+
+def pair_sum(robot: Robot, x):
+    """x_p + x_q over the same circle pairs as `self_clearance`: f32[..., Q] from f32[..., P]."""
+    out = [(x[..., si, None] + x[..., None, sj]).reshape(*x.shape[:-1], -1)
+           for si, sj in body_pair_slices(robot)]
+    return jnp.concatenate(out, axis=-1) if out else jnp.zeros(x.shape[:-1] + (0,), x.dtype)
 
 
 def bounds_ok(robot: Robot, states):
@@ -302,6 +323,26 @@ def valid_kernel(sdf: SdfGrid, robot: Robot, states):
 
 
 _valid_jit = jax.jit(valid_kernel)
+
+
+@jax.jit
+def _certify_kernel(sdf: SdfGrid, robot: Robot, states):
+    """(state certified valid bool[...], body certified free of obstacles bool[..., NB])."""
+    centers = circle_centers(robot, states)
+    clear = circle_clearance(sdf, robot, centers) > 0.0  # [..., P]
+    body = jnp.stack([jnp.all(jnp.where(robot.circle_body == k, clear, True), axis=-1)
+                      for k in range(robot.n_bodies)], axis=-1)
+    ok = jnp.all(clear, axis=-1) & bounds_ok(robot, states)
+    if robot.self_pairs.shape[0]:
+        ok &= jnp.all(self_clearance(robot, centers) > 0.0, axis=-1)
+    return ok, body
+
+
+def certify(sdf: SdfGrid, robot: Robot, states: np.ndarray):
+    """Host wrapper of the certification: (bool[B], bool[B, NB]) for states f[B, dx]."""
+    states = np.asarray(states, dtype=np.float32)
+    ok, body = _certify_kernel(sdf, robot, pad_pow2(states))
+    return np.asarray(ok)[: len(states)], np.asarray(body)[: len(states)]
 
 
 def is_valid(scene: Scene, robot: Robot, states) -> np.ndarray:
