@@ -136,3 +136,18 @@ def test_matches_numpy_reference(maze_scene, robot_name):
         n = steps_j[b]
         np.testing.assert_allclose(np.asarray(got[0][b, : n + 1]), want[0][b, : n + 1], atol=2e-2)
         assert bool(got[4][b]) == bool(want[4][b])
+
+
+def test_chunked_batch_matches_single_scan(maze_scene):
+    """B = 256 runs as two 128-wide chunks; each chunk equals a direct 128-wide call."""
+    robot = mg.make_robot("car")
+    s, t = valid_starts(maze_scene, robot, 128, 6)
+    s = np.resize(s, (256, robot.dx)).astype(np.float32)
+    t = np.resize(t, (256, 2)).astype(np.float32)
+    keys = jax.random.split(jax.random.PRNGKey(1), 256)
+    sdf = scene_sdf(maze_scene)
+    whole = steer_batch(sdf, robot, s, t, keys, SteerConfig(), 10)
+    for half in (slice(0, 128), slice(128, 256)):
+        part = steer_batch(sdf, robot, s[half], t[half], keys[half], SteerConfig(), 10)
+        for x, y in zip(whole, part):
+            np.testing.assert_array_equal(np.asarray(x)[half], np.asarray(y))

@@ -107,6 +107,7 @@ def _step_clearance(sdf: SdfGrid, robot: Robot, centers, prev_centers):
 
 
 MAX_GOALS = 31  # goal bitmasks are int32
+CHUNK = 128  # widest batch one scan runs (see steer_batch)
 
 
 def pad_goals(goals) -> np.ndarray:
@@ -206,8 +207,18 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
 def steer_batch(sdf: SdfGrid, robot: Robot, states, targets, keys, cfg: SteerConfig,
                 max_steps: int, goals=None):
     """`steer_one` over a batch: states f32[B,dx], targets f32[B,2], keys [B] (jitted)."""
-    fn = functools.partial(steer_one, sdf, robot, cfg, max_steps, goals=goals)
-    return jax.vmap(fn)(states, targets, keys)
+    fn = jax.vmap(functools.partial(steer_one, sdf, robot, cfg, max_steps, goals=goals))
+    b = states.shape[0]
+    if b <= CHUNK or b % CHUNK:
+        return fn(states, targets, keys)
+    # Larger batches run as a loop over 128-wide chunks: measured on the 2-core VM, one
+    # 256-wide scan took 2.4x the time of a 128-wide one (its per-step working set falls
+    # out of cache), while the loop costs 2x.
+    def chunks(x):
+        return x.reshape(b // CHUNK, CHUNK, *x.shape[1:])
+
+    out = jax.lax.map(lambda a: fn(*a), (chunks(states), chunks(targets), chunks(keys)))
+    return jax.tree_util.tree_map(lambda x: x.reshape(b, *x.shape[2:]), out)
 
 
 def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps: int = 40,

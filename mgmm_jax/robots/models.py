@@ -254,15 +254,17 @@ def circle_centers(robot: Robot, s, xp=jnp, trig0=None):
         s: f[..., dx].
 
     Returns:
-        f[..., P, 2].
+        f[..., P, 2], body by body (every body has the same P / NB circles).
     """
     pos, c, sn = body_frames(robot, s, xp, trig0)
-    b = robot.circle_body if xp is jnp else np.asarray(robot.circle_body)
-    off = robot.circle_offsets if xp is jnp else np.asarray(robot.circle_offsets)
-    pb, cb, sb = pos[..., b, :], c[..., b], sn[..., b]
-    x = pb[..., 0] + cb * off[:, 0] - sb * off[:, 1]
-    y = pb[..., 1] + sb * off[:, 0] + cb * off[:, 1]
-    return xp.stack([x, y], axis=-1)
+    nb = robot.n_bodies
+    off = xp.asarray(robot.circle_offsets).reshape(nb, -1, 2)
+    # Broadcast each body's frame over its circles; a gather by circle_body lowered far
+    # slower on XLA:CPU.
+    cb, sb = c[..., :, None], sn[..., :, None]
+    x = pos[..., :, None, 0] + cb * off[..., 0] - sb * off[..., 1]
+    y = pos[..., :, None, 1] + sb * off[..., 0] + cb * off[..., 1]
+    return xp.stack([x, y], axis=-1).reshape(*s.shape[:-1], -1, 2)
 
 
 def body_corners(robot: Robot, s) -> np.ndarray:
