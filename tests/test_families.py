@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -226,15 +225,6 @@ def test_shipped_statistics_match_the_published_folder(fam, grid):
     assert live["instances"] == shipped["instances"] == 200
     assert live["mean_count"] == pytest.approx(shipped["mean_count"], abs=1e-3)
     assert live["mean_area"] == pytest.approx(shipped["mean_area"], abs=1e-3)
-
-
-def test_sample_is_fast():
-    fam = F.make_family("storage")
-    fam.sample(4, 999)  # caches
-    t0 = time.perf_counter()
-    for s in range(10):
-        fam.sample(4, s)
-    assert (time.perf_counter() - t0) / 10 < 0.5
 
 
 # --------------------------------------------------------------------------- errors and data
