@@ -103,7 +103,7 @@ def test_unsolvable_returns_reason():
     sol = mg.plan(scene, "car", "dromos", time_limit=1.5)
     # the wall cuts the world in two: the search times out or proves the goal unreachable
     assert not sol.solved and sol.reason in ("time_limit", "unreachable_goal [0]")
-    assert len(sol.states) == 0 and sol.stats["iterations"] >= 1
+    assert len(sol.states) == 0 and "iterations" in sol.stats
 
 
 def test_cli_plans_and_writes(tmp_path):

@@ -19,9 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mgmm_jax.planning.search import UNREACHABLE_CHECK_S
+from mgmm_jax.planning.search import UNREACHABLE_CHECK_S, extend_tree
 from mgmm_jax.planning.solution import goal_mask
-from mgmm_jax.planning.steer import SteerConfig, pad_goals, steer_batch
+from mgmm_jax.planning.steer import SteerConfig, pad_goals
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
@@ -150,14 +150,10 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
         cos = (np.cos(heading) * to[..., 0] + np.sin(heading) * to[..., 1]) / np.maximum(dist, 1e-9)
         score = dist + cfg.heading_weight * (1.0 - cos)
         parents = near[np.arange(B), np.argmin(score, axis=1)]
-        keys = jax.random.split(jax.random.fold_in(key, it), B)
-        out = steer_batch(sdf, robot_dev, tree.states[parents], targets.astype(np.float32),
-                          keys, cfg.steer, K, goals32)
-        states, controls, dts, steps, _, hits = (np.asarray(x) for x in out)
+        ids, masks, steps = extend_tree(tree, sdf, robot_dev, parents, targets,
+                                        jax.random.fold_in(key, it), cfg.steer, K, goals32)
         it += 1
         extensions += B
-        masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
-        ids = tree.add_chains(parents, states, controls, dts, steps, masks)
         got = np.flatnonzero(((masks >> goal) & 1).astype(bool).reshape(-1) & (ids.reshape(-1) >= 0))
         if len(got):
             root = int(ids.reshape(-1)[got[0]])

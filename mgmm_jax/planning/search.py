@@ -110,6 +110,27 @@ class _Groups:
         return len(self.nodes)
 
 
+def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, key,
+                steer_cfg: SteerConfig, max_steps: int, goals):
+    """One batched extension: steer from `parents` toward `targets` and append the accepted
+    steps to the tree with their path-cumulative goal masks.
+
+    Args:
+        parents: i64[B] tree nodes; targets: f[B,2]; key: this iteration's PRNG key;
+        goals: f32[G',4] padded goal squares (`pad_goals`).
+
+    Returns:
+        (ids i64[B,K] new node per step or -1, masks i64[B,K] goals reached, steps i32[B]).
+    """
+    keys = jax.random.split(key, len(parents))
+    out = steer_batch(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), keys,
+                      steer_cfg, max_steps, goals)
+    states, controls, dts, steps, _, hits = (np.asarray(x) for x in out)
+    masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
+    ids = tree.add_chains(parents, states, controls, dts, steps, masks)
+    return ids, masks, steps
+
+
 def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start_state,
                    seed: int, time_limit: float, cfg: SearchConfig = SearchConfig(),
                    deadline: float | None = None) -> SearchResult:
@@ -218,14 +239,10 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
             a = rng.uniform(0.0, 2.0 * np.pi, n_exp)
             local = tree.states[parents[explore], :2] + np.stack([r * np.cos(a), r * np.sin(a)], 1)
             targets[explore] = np.clip(local, lo, hi)
-        keys = jax.random.split(jax.random.fold_in(key, it), B)
-        out = steer_batch(sdf, robot_dev, tree.states[parents], targets.astype(np.float32),
-                          keys, cfg.steer, K, goals32)
-        states, controls, dts, steps, _, hits = (np.asarray(x) for x in out)
+        ids, masks, steps = extend_tree(tree, sdf, robot_dev, parents, targets,
+                                        jax.random.fold_in(key, it), cfg.steer, K, goals32)
         it += 1
         extensions += B
-        masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
-        ids = tree.add_chains(parents, states, controls, dts, steps, masks)
         done = np.flatnonzero((masks == full) & (ids >= 0))
         if len(done):
             node = int(ids.reshape(-1)[done[0]])
