@@ -14,20 +14,8 @@ from pathlib import Path
 import numpy as np
 
 import mgmm_jax as mg
+from mgmm_jax.robots.models import random_states
 from mgmm_jax.world.published import load_published_instance
-
-
-def random_states(robot, scene, n, rng):
-    xmin, ymin, xmax, ymax = scene.bounds
-    s = np.zeros((n, robot.dx))
-    s[:, 0] = rng.uniform(xmin, xmax, n)
-    s[:, 1] = rng.uniform(ymin, ymax, n)
-    s[:, 2] = rng.uniform(-np.pi, np.pi, n)
-    s[:, 3] = rng.uniform(-1.5, 1.5, n)
-    s[:, 4] = rng.uniform(-2.25, 2.25, n)
-    if robot.n_trailers:
-        s[:, 5:] = s[:, 2:3] + rng.normal(0, 0.4, (n, robot.n_trailers))
-    return s
 
 
 def main(argv=None) -> int:
@@ -52,7 +40,7 @@ def main(argv=None) -> int:
                 robot = mg.make_robot(name)
                 n = free = unsafe = refused = 0
                 for scene in scenes:
-                    s = random_states(robot, scene, args.states, rng)
+                    s = random_states(robot, scene.bounds, args.states, rng)
                     fast = mg.is_valid(scene, robot, s)
                     exact = mg.is_valid_exact(scene, robot, s)
                     n += len(s)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import mgmm_jax as mg
-from mgmm_jax.robots import body_corners, circle_centers, rk4
+from mgmm_jax.robots import body_corners, circle_centers, models, rk4
 
 
 def ref_derivative(name, s, u):
@@ -33,14 +33,7 @@ def ref_rk4(name, s, u, dt):
 
 
 def random_states(robot, n, rng):
-    s = np.zeros((n, robot.dx))
-    s[:, :2] = rng.uniform(0, 50, (n, 2))
-    s[:, 2] = rng.uniform(-np.pi, np.pi, n)
-    s[:, 3] = rng.uniform(-1.5, 1.5, n)
-    s[:, 4] = rng.uniform(-2.25, 2.25, n)
-    if robot.n_trailers:
-        s[:, 5:] = s[:, 2:3] + rng.normal(0, 0.4, (n, robot.n_trailers))
-    return s
+    return models.random_states(robot, [0, 0, 50, 50], n, rng)
 
 
 @pytest.mark.parametrize("name", mg.ROBOT_NAMES)

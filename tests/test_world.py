@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import mgmm_jax as mg
+from mgmm_jax.robots import models
 from mgmm_jax.world.published import (
     convert_folder,
     goal_points,
@@ -184,16 +185,7 @@ def test_empty_scene_sdf():
 
 
 def random_states(robot, scene, n, rng):
-    xmin, ymin, xmax, ymax = scene.bounds
-    s = np.zeros((n, robot.dx))
-    s[:, 0] = rng.uniform(xmin, xmax, n)
-    s[:, 1] = rng.uniform(ymin, ymax, n)
-    s[:, 2] = rng.uniform(-np.pi, np.pi, n)
-    s[:, 3] = rng.uniform(-1.5, 1.5, n)
-    s[:, 4] = rng.uniform(-2.25, 2.25, n)
-    if robot.n_trailers:
-        s[:, 5:] = s[:, 2:3] + rng.normal(0, 0.4, (n, robot.n_trailers))
-    return s
+    return models.random_states(robot, scene.bounds, n, rng)
 
 
 @pytest.mark.parametrize("robot_name", mg.ROBOT_NAMES)

@@ -307,3 +307,22 @@ def simulate(robot: Robot, states, controls, dt, n_sub: int = 1) -> np.ndarray:
     controls = np.asarray(controls, dtype=np.float32)
     dt = np.broadcast_to(np.asarray(dt, dtype=np.float32), states.shape[:-1])
     return np.asarray(_simulate_jit(robot, states, controls, dt, int(n_sub)))
+
+
+def random_states(robot: Robot, bounds, n: int, rng: np.random.Generator,
+                  trailer_spread: float = 0.4) -> np.ndarray:
+    """n states drawn uniformly over the bounds and over every bound of psi and v, with
+    trailer angles around the heading (normal, `trailer_spread` rad): f64[n, dx].
+
+    Valid or not: for testing and measuring validity checks.
+    """
+    xmin, ymin, xmax, ymax = np.asarray(bounds, dtype=np.float64)
+    s = np.zeros((n, robot.dx))
+    s[:, 0] = rng.uniform(xmin, xmax, n)
+    s[:, 1] = rng.uniform(ymin, ymax, n)
+    s[:, 2] = rng.uniform(-np.pi, np.pi, n)
+    s[:, 3] = rng.uniform(-float(robot.psi_max), float(robot.psi_max), n)
+    s[:, 4] = rng.uniform(-float(robot.v_max), float(robot.v_max), n)
+    if robot.n_trailers:
+        s[:, 5:] = s[:, 2:3] + rng.normal(0, trailer_spread, (n, robot.n_trailers))
+    return s
