@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
-from mgmm_jax.world.sdf import SdfGrid, certified_valid, sdf_lookup
+from mgmm_jax.world.sdf import SdfGrid, certified_valid, pad_pow2, sdf_lookup
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,8 +139,8 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
                 continue
             npts = int(np.ceil(min(hi, cfg.max_edge) / cfg.edge_step)) + 1
             npts = min(npts, n_points)
-            aa = _pad(a[sel]).astype(np.float32)
-            bb = _pad(b[sel]).astype(np.float32)
+            aa = pad_pow2(a[sel], minimum=1024).astype(np.float32)
+            bb = pad_pow2(b[sel], minimum=1024).astype(np.float32)
             res = np.asarray(_edge_clear(sdf, aa, bb, jnp.float32(half_width(robot)), npts))
             ok[sel] = res[: len(sel)]
         pairs = pairs[ok]
@@ -154,10 +154,3 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
     dist_g, pred = dijkstra(graph, directed=False, indices=goal_vertex, return_predecessors=True)
     return Roadmap(xy=xy, edges=pairs, goal_vertex=goal_vertex, start_vertex=start_vertex,
                    dist=dist_g, pred=pred, kd=kd)
-
-
-def _pad(x: np.ndarray) -> np.ndarray:
-    """Pad rows to a power of two (min 1024) so edge batches reuse compiled shapes."""
-    n = len(x)
-    m = max(1024, 1 << max(n - 1, 0).bit_length())
-    return np.concatenate([x, np.repeat(x[:1], m - n, axis=0)]) if m > n else x

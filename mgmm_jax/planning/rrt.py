@@ -15,13 +15,11 @@ import dataclasses
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mgmm_jax.planning.search import UNREACHABLE_CHECK_S, extend_tree
-from mgmm_jax.planning.solution import goal_mask
-from mgmm_jax.planning.steer import SteerConfig, pad_goals
+from mgmm_jax.planning.search import UNREACHABLE_CHECK_S, SearchSetup, extend_tree
+from mgmm_jax.planning.steer import SteerConfig
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
@@ -104,21 +102,16 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
                    deadline: float, cfg: RRTConfig = RRTConfig()) -> RRTResult:
     """Plan to every goal of `scene` in one fixed order, one RRT per goal."""
     t0 = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    key = jax.random.PRNGKey(seed)
-    robot_dev = robot.to_device()
-    goals = scene.goals
-    n_goals = len(goals)
-    full = (1 << n_goals) - 1
-    centres = goals[:, :2]
-    eu = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
-    tours = make_tour_solver(eu)
-    goals32 = jnp.asarray(pad_goals(goals))
-    start_state = np.asarray(start_state, dtype=np.float32)
-    root_mask = goal_mask(scene, start_state)
-    order, _ = tours.tour(np.linalg.norm(centres - start_state[:2], axis=1), full & ~root_mask)
+    setup = SearchSetup.start(scene, robot, start_state, seed)
+    rng, key, robot_dev, goals32, full, tree = (
+        setup.rng, setup.key, setup.robot, setup.goals, setup.full, setup.tree)
+    start_state = tree.states[0]
+    n_goals = scene.n_goals
+    centres = scene.goals[:, :2]
+    tours = make_tour_solver(np.linalg.norm(centres[:, None] - centres[None], axis=-1))
+    order, _ = tours.tour(np.linalg.norm(centres - start_state[:2], axis=1),
+                          full & ~int(tree.reached[0]))
     tour_seconds = time.perf_counter() - t0
-    tree = MotionTree(start_state, root_mask, capacity=8192)
     lo, hi = scene.bounds[:2], scene.bounds[2:]
     B, K = cfg.batch, cfg.max_steps
     root, it, extensions = 0, 0, 0

@@ -110,6 +110,26 @@ class _Groups:
         return len(self.nodes)
 
 
+@dataclasses.dataclass
+class SearchSetup:
+    """What both tree searches start from: seeded generators, device-side robot and padded
+    goals, the goal bitmask of everything and the tree rooted at the start."""
+
+    rng: np.random.Generator
+    key: jax.Array
+    robot: Robot  # device leaves
+    goals: jax.Array  # f32[G', 4] padded (`pad_goals`)
+    full: int
+    tree: MotionTree
+
+    @classmethod
+    def start(cls, scene: Scene, robot: Robot, start_state, seed: int) -> SearchSetup:
+        start_state = np.asarray(start_state, dtype=np.float32)
+        tree = MotionTree(start_state, goal_mask(scene, start_state), capacity=8192)
+        return cls(np.random.default_rng(seed), jax.random.PRNGKey(seed), robot.to_device(),
+                   jnp.asarray(pad_goals(scene.goals)), (1 << scene.n_goals) - 1, tree)
+
+
 def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, key,
                 steer_cfg: SteerConfig, max_steps: int, goals):
     """One batched extension: steer from `parents` toward `targets` and append the accepted
@@ -137,19 +157,13 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     """Run the grouped search until a node reaches every goal or time runs out."""
     t0 = time.perf_counter()
     deadline = deadline if deadline is not None else t0 + time_limit
-    rng = np.random.default_rng(seed)
-    key = jax.random.PRNGKey(seed)
-    robot_dev = robot.to_device()
-    goals = scene.goals
-    n_goals = len(goals)
-    full = (1 << n_goals) - 1
+    setup = SearchSetup.start(scene, robot, start_state, seed)
+    rng, key, robot_dev, goals32, full, tree = (
+        setup.rng, setup.key, setup.robot, setup.goals, setup.full, setup.tree)
+    root_mask = int(tree.reached[0])
+    n_goals = scene.n_goals
     tours = make_tour_solver(guide.goal_distances())
-    goals32 = jnp.asarray(pad_goals(goals))
     lo, hi = scene.bounds[:2], scene.bounds[2:]
-
-    start_state = np.asarray(start_state, dtype=np.float32)
-    root_mask = goal_mask(scene, start_state)
-    tree = MotionTree(start_state, root_mask, capacity=8192)
     groups = _Groups()
 
     def file_nodes(nodes: np.ndarray) -> None:

@@ -327,15 +327,14 @@ _valid_jit = jax.jit(valid_kernel)
 
 @jax.jit
 def _certify_kernel(sdf: SdfGrid, robot: Robot, states):
-    """(state certified valid bool[...], body certified free of obstacles bool[..., NB])."""
-    centers = circle_centers(robot, states)
-    clear = circle_clearance(sdf, robot, centers) > 0.0  # [..., P]
-    body = jnp.stack([jnp.all(jnp.where(robot.circle_body == k, clear, True), axis=-1)
-                      for k in range(robot.n_bodies)], axis=-1)
-    ok = jnp.all(clear, axis=-1) & bounds_ok(robot, states)
-    if robot.self_pairs.shape[0]:
-        ok &= jnp.all(self_clearance(robot, centers) > 0.0, axis=-1)
-    return ok, body
+    """(state certified valid bool[...], body certified free of obstacles bool[..., NB]).
+
+    The footprint work repeats `valid_kernel`'s; XLA merges the two within this one jit.
+    """
+    clear = circle_clearance(sdf, robot, circle_centers(robot, states)) > 0.0  # [..., P]
+    # Circles are stored body by body: one row per body.
+    body = jnp.all(clear.reshape(*clear.shape[:-1], robot.n_bodies, -1), axis=-1)
+    return valid_kernel(sdf, robot, states), body
 
 
 def certify(sdf: SdfGrid, robot: Robot, states: np.ndarray):
