@@ -19,8 +19,8 @@ from mgmm_jax.errors import MgmmError, PlanningError
 from mgmm_jax.planning.roadmap import RoadmapConfig, build_roadmap
 from mgmm_jax.planning.rrt import RRTConfig, sequential_rrt
 from mgmm_jax.planning.search import RoadmapGuide, SearchConfig, grouped_search
-from mgmm_jax.planning.steer import MAX_GOALS
 from mgmm_jax.planning.solution import Solution, goal_hits, path_length, verify
+from mgmm_jax.planning.steer import MAX_GOALS
 from mgmm_jax.robots.models import Robot, make_robot
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene, load_scene

@@ -28,12 +28,14 @@ from mgmm_jax.world.sdf import SdfGrid, certified_valid, pad_pow2, sdf_lookup
 @dataclasses.dataclass(frozen=True)
 class RoadmapConfig:
     """Attributes: samples (vertex count), neighbors (k of the kNN graph), edge_step (m
-    between edge checks), sample_batch (candidates per validity call), max_edge (m)."""
+    between edge checks), sample_batch (states per validity call), headings (tried per
+    sampled position, see `sample_states`), max_edge (m)."""
 
     samples: int = 3000
     neighbors: int = 25
     edge_step: float = 0.2
     sample_batch: int = 4096
+    headings: int = 8
     max_edge: float = 6.0
 
 
@@ -85,19 +87,30 @@ def _edge_clear(sdf: SdfGrid, a, b, radius, n_points: int):
 
 
 def sample_states(scene: Scene, sdf: SdfGrid, robot: Robot, n: int, rng: np.random.Generator,
-                  batch: int = 4096) -> np.ndarray:
-    """n valid robot states (x, y, theta, 0, 0, trailers = theta) drawn uniformly: f64[n,dx]."""
+                  batch: int = 4096, headings: int = 1) -> np.ndarray:
+    """n valid robot states (x, y, theta, 0, 0, trailers = theta): f64[n,dx].
+
+    Positions are uniform over the scene. With `headings` = H > 1, each position is tried at
+    H evenly spaced headings (one random offset per position) and kept, at its first valid
+    heading, when any of them is valid: the vertices are then uniform over the positions
+    where the robot fits at all, so a corridor the robot fits only lengthwise still gets
+    its vertices (a random heading fits there too rarely for a uniform sampler to see).
+    """
     xmin, ymin, xmax, ymax = scene.bounds
+    per = max(batch // headings, 1)
     out, have = [], 0
     for _ in range(200):
-        s = np.zeros((batch, robot.dx))
-        s[:, 0] = rng.uniform(xmin, xmax, batch)
-        s[:, 1] = rng.uniform(ymin, ymax, batch)
-        s[:, 2] = rng.uniform(-np.pi, np.pi, batch)
-        s[:, 5:] = s[:, 2:3]
-        ok = certified_valid(sdf, robot, s)
-        out.append(s[ok])
-        have += int(ok.sum())
+        s = np.zeros((per, headings, robot.dx))
+        s[..., 0] = rng.uniform(xmin, xmax, per)[:, None]
+        s[..., 1] = rng.uniform(ymin, ymax, per)[:, None]
+        s[..., 2] = (rng.uniform(-np.pi, np.pi, per)[:, None]
+                     + 2.0 * np.pi / headings * np.arange(headings)[None, :])
+        s[..., 2] = (s[..., 2] + np.pi) % (2.0 * np.pi) - np.pi
+        s[..., 5:] = s[..., 2:3]
+        ok = certified_valid(sdf, robot, s.reshape(-1, robot.dx)).reshape(per, headings)
+        keep = np.flatnonzero(ok.any(axis=1))
+        out.append(s[keep, ok[keep].argmax(axis=1)])
+        have += len(keep)
         if have >= n:
             break
     return np.concatenate(out)[:n]
@@ -111,7 +124,8 @@ def half_width(robot: Robot) -> float:
 def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Generator,
                   cfg: RoadmapConfig = RoadmapConfig()) -> Roadmap:
     """Sample, connect, check and search the roadmap of a scene."""
-    verts = sample_states(scene, sdf, robot, cfg.samples, rng, cfg.sample_batch)[:, :2]
+    verts = sample_states(scene, sdf, robot, cfg.samples, rng, cfg.sample_batch,
+                          cfg.headings)[:, :2]
     xy = np.concatenate([verts, scene.start[None, :2], scene.goals[:, :2]])
     g = scene.n_goals
     start_vertex = len(xy) - g - 1

@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import time
 
-import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -143,8 +142,8 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
         cos = (np.cos(heading) * to[..., 0] + np.sin(heading) * to[..., 1]) / np.maximum(dist, 1e-9)
         score = dist + cfg.heading_weight * (1.0 - cos)
         parents = near[np.arange(B), np.argmin(score, axis=1)]
-        ids, masks, steps = extend_tree(tree, sdf, robot_dev, parents, targets,
-                                        jax.random.fold_in(key, it), cfg.steer, K, goals32)
+        ids, masks, steps = extend_tree(tree, sdf, robot_dev, parents, targets, key, it,
+                                        cfg.steer, K, goals32)
         it += 1
         extensions += B
         got = np.flatnonzero(((masks >> goal) & 1).astype(bool).reshape(-1) & (ids.reshape(-1) >= 0))

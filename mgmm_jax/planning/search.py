@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mgmm_jax.planning.solution import goal_mask
-from mgmm_jax.planning.steer import SteerConfig, pad_goals, steer_batch
+from mgmm_jax.planning.steer import SteerConfig, pad_goals, steer_iteration
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
@@ -131,21 +131,21 @@ class SearchSetup:
 
 
 def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, key,
-                steer_cfg: SteerConfig, max_steps: int, goals):
+                index: int, steer_cfg: SteerConfig, max_steps: int, goals):
     """One batched extension: steer from `parents` toward `targets` and append the accepted
     steps to the tree with their path-cumulative goal masks.
 
     Args:
-        parents: i64[B] tree nodes; targets: f[B,2]; key: this iteration's PRNG key;
+        parents: i64[B] tree nodes; targets: f[B,2]; key: the search's PRNG key and index
+        the iteration (the extensions' keys are split from `fold_in(key, index)`);
         goals: f32[G',4] padded goal squares (`pad_goals`).
 
     Returns:
         (ids i64[B,K] new node per step or -1, masks i64[B,K] goals reached, steps i32[B]).
     """
-    keys = jax.random.split(key, len(parents))
-    out = steer_batch(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), keys,
-                      steer_cfg, max_steps, goals)
-    states, controls, dts, steps, _, hits = (np.asarray(x) for x in out)
+    out = steer_iteration(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), key,
+                          np.uint32(index), steer_cfg, max_steps, goals)
+    states, controls, dts, steps, _, hits = jax.device_get(out)
     masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
     ids = tree.add_chains(parents, states, controls, dts, steps, masks)
     return ids, masks, steps
@@ -253,8 +253,8 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
             a = rng.uniform(0.0, 2.0 * np.pi, n_exp)
             local = tree.states[parents[explore], :2] + np.stack([r * np.cos(a), r * np.sin(a)], 1)
             targets[explore] = np.clip(local, lo, hi)
-        ids, masks, steps = extend_tree(tree, sdf, robot_dev, parents, targets,
-                                        jax.random.fold_in(key, it), cfg.steer, K, goals32)
+        ids, masks, steps = extend_tree(tree, sdf, robot_dev, parents, targets, key, it,
+                                        cfg.steer, K, goals32)
         it += 1
         extensions += B
         done = np.flatnonzero((masks == full) & (ids >= 0))

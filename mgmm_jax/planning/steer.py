@@ -221,6 +221,16 @@ def steer_batch(sdf: SdfGrid, robot: Robot, states, targets, keys, cfg: SteerCon
     return jax.tree_util.tree_map(lambda x: x.reshape(b, *x.shape[2:]), out)
 
 
+@functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))
+def steer_iteration(sdf: SdfGrid, robot: Robot, states, targets, key, index, cfg: SteerConfig,
+                    max_steps: int, goals=None):
+    """`steer_batch` with the per-extension keys split from `fold_in(key, index)` inside the
+    kernel: a search iteration then costs one dispatch instead of three (the key handling
+    alone took ~0.5 ms per iteration on the host)."""
+    keys = jax.random.split(jax.random.fold_in(key, index), states.shape[0])
+    return steer_batch(sdf, robot, states, targets, keys, cfg, max_steps, goals)
+
+
 def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps: int = 40,
           cfg: SteerConfig = SteerConfig()):
     """Extend a batch of states toward a batch of target points (numpy in, numpy out).
