@@ -39,7 +39,7 @@ def _dromos(scene, sdf, robot, start, seed, deadline, stats):
                          deadline=deadline)
     stats["time_search"] = res.seconds
     stats.update(iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
-                 extensions=res.extensions)
+                 extensions=res.extensions, rescues=res.rescues, time_rescue=res.rescue_seconds)
     if not res.solved:
         return None, res.reason, {"tree": res.tree, "roadmap": rm}
     _, states, controls, dt = res.tree.path_to(res.node)

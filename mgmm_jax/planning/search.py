@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mgmm_jax.planning.lattice import Lattice, build_lattice
 from mgmm_jax.planning.solution import goal_mask
 from mgmm_jax.planning.steer import SteerConfig, pad_goals, steer_iteration
 from mgmm_jax.planning.tours import make_tour_solver
@@ -69,6 +70,18 @@ class SearchConfig:
         file_every: every k-th step of an extension (and its last) is filed into a group;
             the steps between stay in the tree for the trajectory only.
         steer: the steering kernel's settings.
+        rescue_after: iterations (~1 s) without a node reaching more goals than before,
+            after which the narrow-passage rescue starts (counted in iterations, not
+            seconds, so that a seed still gives one result):
+            a heading-aware lattice (planning/lattice.py; robots without trailers) over a
+            window at the heaviest group, and from then on `rescue_share` of every batch
+            extends that group's goal set's nodes in the window, picked by lattice
+            cost-to-go (softmin, `rescue_temperature` m), toward the position `reach`
+            ~ U(rescue_reach) m down their lattice path, in the lattice's direction with
+            probability `rescue_follow_sign`. It ends when more goals are reached; a new
+            stall starts a new one.
+        rescue_window: the largest side (m) of a lattice window; rescue_margin (m) around
+            the nodes (and the goal, when it is within rescue_goal_radius m).
     """
 
     batch: int = 64
@@ -80,6 +93,14 @@ class SearchConfig:
     discount: float = 0.95
     file_every: int = 5
     steer: SteerConfig = SteerConfig(reverse=0.15, slow_clearance=0.2)
+    rescue_after: int = 150
+    rescue_share: float = 0.5
+    rescue_temperature: float = 1.0
+    rescue_reach: tuple = (1.2, 3.0)
+    rescue_follow_sign: float = 0.7
+    rescue_window: float = 14.0
+    rescue_margin: float = 4.0
+    rescue_goal_radius: float = 9.0
 
 
 @dataclasses.dataclass
@@ -93,6 +114,8 @@ class SearchResult:
     seconds: float = 0.0
     extensions: int = 0
     table: _Groups | None = None  # the group bookkeeping, for tests and pictures
+    rescues: int = 0  # narrow-passage rescues started
+    rescue_seconds: float = 0.0  # time spent building their lattices
 
 
 class _Groups:
@@ -108,6 +131,52 @@ class _Groups:
 
     def __len__(self) -> int:
         return len(self.nodes)
+
+
+class _Rescue:
+    """The nodes of one goal set inside a lattice window, with their lattice cost-to-go
+    (the KEEP cheapest)."""
+
+    KEEP = 4096
+
+    def __init__(self, lattice: Lattice, unreached: int, full: int, cfg: SearchConfig):
+        self.lattice, self.unreached, self.full, self.cfg = lattice, unreached, full, cfg
+        self.nodes = np.zeros(0, dtype=np.int64)
+        self.cost = np.zeros(0)
+
+    @property
+    def size(self) -> int:
+        return len(self.nodes)
+
+    def done(self, reached: np.ndarray) -> bool:
+        """Whether a node of masks `reached` has this goal set's goals and its goal too."""
+        need = (self.full & ~self.unreached) | (1 << self.lattice.goal)
+        return bool(np.any((reached & need) == need))
+
+    def add(self, tree: MotionTree, nodes: np.ndarray) -> None:
+        nodes = nodes[(self.full & ~tree.reached[nodes]) == self.unreached]
+        nodes = nodes[self.lattice.contains(tree.states[nodes, :2])]
+        if len(nodes) == 0:
+            return
+        u = self.lattice.snap(tree.states[nodes])
+        cost = np.where(u >= 0, self.lattice.cost[np.maximum(u, 0)], np.inf)
+        # Nodes already at a border exit have nowhere to go in the lattice: leave them to
+        # the groups (goal-side ends stay: their walk heads into the goal).
+        fin = np.isfinite(cost) & ((self.lattice.nxt[np.maximum(u, 0)] >= 0) | (cost <= 1e-6))
+        self.nodes = np.concatenate([self.nodes, nodes[fin]])
+        self.cost = np.concatenate([self.cost, cost[fin]])
+        if len(self.cost) > 2 * self.KEEP:  # keep the KEEP best: picking stays O(KEEP)
+            best = np.argpartition(self.cost, self.KEEP)[: self.KEEP]
+            self.nodes, self.cost = self.nodes[best], self.cost[best]
+
+    def pick(self, rng: np.random.Generator, n: int, tree: MotionTree):
+        """(parents i64[n], targets f64[n,2], signs f32[n]) for n rescue extensions."""
+        w = np.exp(-(self.cost - self.cost.min()) / self.cfg.rescue_temperature)
+        parents = self.nodes[rng.choice(len(w), size=n, p=w / w.sum())]
+        reach = rng.uniform(*self.cfg.rescue_reach, n)
+        targets, sign, _ = self.lattice.targets(tree.states[parents], reach)
+        sign = np.where(rng.random(n) < self.cfg.rescue_follow_sign, sign, 0.0)
+        return parents, targets, sign.astype(np.float32)
 
 
 @dataclasses.dataclass
@@ -131,20 +200,22 @@ class SearchSetup:
 
 
 def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, key,
-                index: int, steer_cfg: SteerConfig, max_steps: int, goals):
+                index: int, steer_cfg: SteerConfig, max_steps: int, goals, signs=None):
     """One batched extension: steer from `parents` toward `targets` and append the accepted
     steps to the tree with their path-cumulative goal masks.
 
     Args:
         parents: i64[B] tree nodes; targets: f[B,2]; key: the search's PRNG key and index
         the iteration (the extensions' keys are split from `fold_in(key, index)`);
-        goals: f32[G',4] padded goal squares (`pad_goals`).
+        goals: f32[G',4] padded goal squares (`pad_goals`); signs: optional f[B] driving
+        direction per extension (+1 / -1; 0 or None: drawn by the kernel).
 
     Returns:
         (ids i64[B,K] new node per step or -1, masks i64[B,K] goals reached, steps i32[B]).
     """
+    signs = np.zeros(len(parents), np.float32) if signs is None else np.asarray(signs, np.float32)
     out = steer_iteration(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), key,
-                          np.uint32(index), steer_cfg, max_steps, goals)
+                          np.uint32(index), steer_cfg, max_steps, goals, signs)
     states, controls, dts, steps, _, hits = jax.device_get(out)
     masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
     ids = tree.add_chains(parents, states, controls, dts, steps, masks)
@@ -214,6 +285,48 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     log_discount = float(np.log(cfg.discount))
     it = 0
     extensions = 0
+    # The narrow-passage rescue (see SearchConfig), for robots the lattice covers.
+    rescue_on = robot.n_trailers == 0 and cfg.rescue_share > 0.0
+    rescue_now: _Rescue | None = None
+    rescues, rescue_s = 0, 0.0
+    best_goals = int(np.bitwise_count(np.int64(root_mask)))
+    last_gain_it = 0
+
+    def _start_rescue(lw) -> _Rescue | None:
+        # The goal set and next goal of the heaviest group; the window goes where that goal
+        # set's nodes came closest to the goal by the guide (the stuck front; the heaviest
+        # group itself may be a fresh one elsewhere, its weight not yet discounted).
+        top = int(np.argmax(lw))
+        goal, unreached = groups.first_goal[top], groups.unreached[top]
+        if goal < 0:
+            return None
+        same = [gid for gid in range(len(groups))
+                if groups.unreached[gid] == unreached and groups.first_goal[gid] == goal]
+        closest = guide.start_costs(np.asarray([groups.region[gid] for gid in same]))[:, goal]
+        gid = same[int(np.argmin(closest))]
+        xy = tree.states[groups.nodes[gid][-200:], :2].astype(np.float64)
+        if (rescue_now is not None and rescue_now.unreached == unreached
+                and rescue_now.lattice.goal == goal
+                and rescue_now.lattice.contains(xy.mean(axis=0, keepdims=True))[0]):
+            return rescue_now  # the same front: keep its lattice and nodes
+        c = xy.mean(axis=0)
+        g_lo, g_hi = scene.goals[goal, :2] - scene.goals[goal, 2:], scene.goals[goal, :2] + scene.goals[goal, 2:]
+        pts = [xy]
+        if np.linalg.norm(scene.goals[goal, :2] - c) <= cfg.rescue_goal_radius:
+            pts.append(np.stack([g_lo, g_hi]))
+        pts = np.concatenate(pts)
+        half = 0.5 * cfg.rescue_window
+        mid = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+        w_lo = np.maximum(np.maximum(pts.min(axis=0) - cfg.rescue_margin, mid - half), lo)
+        w_hi = np.minimum(np.minimum(pts.max(axis=0) + cfg.rescue_margin, mid + half), hi)
+
+        def exit_cost(p):
+            return guide.start_costs(guide.region(p))[:, goal]
+
+        lattice = build_lattice(scene, sdf, robot, goal, (*w_lo, *w_hi), exit_cost)
+        res = _Rescue(lattice, unreached, full, cfg)
+        res.add(tree, np.flatnonzero((full & ~tree.reached[: tree.size]) == unreached))
+        return res
     while time.perf_counter() < deadline:
         if check_at is not None and time.perf_counter() > check_at:
             check_at = None
@@ -226,7 +339,8 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         # Share the batch among the chosen groups in proportion to their weight.
         share = np.exp(lw[top] - lw[top].max())
         share /= share.sum()
-        counts = rng.multinomial(B, share)
+        n_r = round(B * cfg.rescue_share) if rescue_now is not None and rescue_now.size else 0
+        counts = rng.multinomial(B - n_r, share)
         parents = np.empty(B, dtype=np.int64)
         targets = np.empty((B, 2))
         pos = 0
@@ -247,27 +361,53 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
             groups.log_weight[gid] += n * log_discount
             pos += n
         explore = rng.random(B) < cfg.explore
+        explore[B - n_r:] = False
         n_exp = int(explore.sum())
         if n_exp:
             r = cfg.explore_radius * np.sqrt(rng.random(n_exp))
             a = rng.uniform(0.0, 2.0 * np.pi, n_exp)
             local = tree.states[parents[explore], :2] + np.stack([r * np.cos(a), r * np.sin(a)], 1)
             targets[explore] = np.clip(local, lo, hi)
+        signs = None
+        if n_r:
+            parents[B - n_r:], targets[B - n_r:], sign = rescue_now.pick(rng, n_r, tree)
+            signs = np.zeros(B, np.float32)
+            signs[B - n_r:] = sign
         ids, masks, steps = extend_tree(tree, sdf, robot_dev, parents, targets, key, it,
-                                        cfg.steer, K, goals32)
+                                        cfg.steer, K, goals32, signs)
         it += 1
         extensions += B
+        if rescue_on:
+            now = time.perf_counter()
+            new_ids = ids[ids >= 0]
+            gained = int(np.bitwise_count(tree.reached[new_ids]).max(initial=0))
+            if gained > best_goals:
+                best_goals, last_gain_it, rescue_now = gained, it, None
+            elif it - last_gain_it >= cfg.rescue_after and deadline - now > 1.5:
+                rescue_now = _start_rescue(lw)
+                rescues += 1
+                last_gain_it = it
+                rescue_s += time.perf_counter() - now
+            elif rescue_now is not None:
+                if rescue_now.done(tree.reached[new_ids]):
+                    # Its goal set got its goal: the front moves on (not always to a new
+                    # record count, since another goal set may be ahead).
+                    rescue_now, last_gain_it = None, it
+                else:
+                    rescue_now.add(tree, new_ids)
         done = np.flatnonzero((masks == full) & (ids >= 0))
         if len(done):
             node = int(ids.reshape(-1)[done[0]])
             return SearchResult(True, tree, node, it, len(groups), seconds=time.perf_counter() - t0,
-                                extensions=extensions, table=groups)
+                                extensions=extensions, table=groups, rescues=rescues,
+                                rescue_seconds=rescue_s)
         k = np.arange(K)[None, :]
         file_mask = (ids >= 0) & (((k + 1) % cfg.file_every == 0) | (k == steps[:, None] - 1))
         if file_mask.any():
             file_nodes(ids[file_mask])
     return SearchResult(False, tree, -1, it, len(groups), reason="time_limit",
-                        seconds=time.perf_counter() - t0, extensions=extensions, table=groups)
+                        seconds=time.perf_counter() - t0, extensions=extensions, table=groups,
+                        rescues=rescues, rescue_seconds=rescue_s)
 
 
 class RoadmapGuide:

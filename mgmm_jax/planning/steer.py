@@ -121,24 +121,27 @@ def pad_goals(goals) -> np.ndarray:
     return np.concatenate([goals, pad])
 
 
-def jitter(cfg: SteerConfig, key):
+def jitter(cfg: SteerConfig, key, sign=None):
     """The per-extension steering bias (rad), speed-cap factor and direction (+1 forward,
-    -1 backward) drawn from `key`."""
+    -1 backward) drawn from `key`; a nonzero `sign` fixes the direction instead."""
     kb, kv, kr = jax.random.split(key, 3)
     bias = cfg.jitter * jax.random.uniform(kb, (), minval=-1.0, maxval=1.0)
     vcap = 1.0 - cfg.jitter * 2.0 * jax.random.uniform(kv, ())
     sgn = jnp.where(jax.random.uniform(kr, ()) < cfg.reverse, -1.0, 1.0)
+    if sign is not None:
+        sgn = jnp.where(sign != 0, jnp.sign(sign), sgn)
     return bias, vcap, sgn
 
 
 def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, state, target, key,
-              goals=None):
+              sign=None, goals=None):
     """One extension (pure; vmapped by `steer_batch`).
 
     Args:
         state: f32[dx] start state (assumed valid).
         target: f32[2] target point.
         key: PRNG key for this extension's jitter.
+        sign: optional f32[]: +1 drive forward, -1 backward, 0 draw (`cfg.reverse`).
         goals: optional f32[G,4] goal squares (cx, cy, hx, hy), G <= 31.
 
     Returns:
@@ -146,7 +149,7 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
         hits i32[K]: the bitmask of the goals containing each accepted step's position
         (computed here so the host loop need not; 0 without goals or after the stop).
     """
-    jit = jitter(cfg, key)
+    jit = jitter(cfg, key, sign)
     dt = jnp.float32(cfg.dt)
 
     def body(carry, _):
@@ -205,30 +208,34 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
 
 @functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))
 def steer_batch(sdf: SdfGrid, robot: Robot, states, targets, keys, cfg: SteerConfig,
-                max_steps: int, goals=None):
-    """`steer_one` over a batch: states f32[B,dx], targets f32[B,2], keys [B] (jitted)."""
+                max_steps: int, goals=None, signs=None):
+    """`steer_one` over a batch: states f32[B,dx], targets f32[B,2], keys [B] and optional
+    signs f32[B] (+1 / -1 fixes an extension's direction, 0 draws it) (jitted)."""
+    if signs is None:
+        signs = jnp.zeros(states.shape[0], jnp.float32)
     fn = jax.vmap(functools.partial(steer_one, sdf, robot, cfg, max_steps, goals=goals))
     b = states.shape[0]
     if b <= CHUNK or b % CHUNK:
-        return fn(states, targets, keys)
+        return fn(states, targets, keys, signs)
     # Larger batches run as a loop over 128-wide chunks: measured on the 2-core VM, one
     # 256-wide scan took 2.4x the time of a 128-wide one (its per-step working set falls
     # out of cache), while the loop costs 2x.
     def chunks(x):
         return x.reshape(b // CHUNK, CHUNK, *x.shape[1:])
 
-    out = jax.lax.map(lambda a: fn(*a), (chunks(states), chunks(targets), chunks(keys)))
+    out = jax.lax.map(lambda a: fn(*a),
+                      (chunks(states), chunks(targets), chunks(keys), chunks(signs)))
     return jax.tree_util.tree_map(lambda x: x.reshape(b, *x.shape[2:]), out)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))
 def steer_iteration(sdf: SdfGrid, robot: Robot, states, targets, key, index, cfg: SteerConfig,
-                    max_steps: int, goals=None):
+                    max_steps: int, goals=None, signs=None):
     """`steer_batch` with the per-extension keys split from `fold_in(key, index)` inside the
     kernel: a search iteration then costs one dispatch instead of three (the key handling
     alone took ~0.5 ms per iteration on the host)."""
     keys = jax.random.split(jax.random.fold_in(key, index), states.shape[0])
-    return steer_batch(sdf, robot, states, targets, keys, cfg, max_steps, goals)
+    return steer_batch(sdf, robot, states, targets, keys, cfg, max_steps, goals, signs)
 
 
 def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps: int = 40,

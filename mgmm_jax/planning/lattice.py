@@ -1,0 +1,231 @@
+"""A heading-aware lattice over (x, y, theta): the narrow-passage rescue of the grouped search.
+
+The roadmap only knows where the robot's half-width fits; a doorway that the 2 m car can pass
+only by turning at the right place looks open to it, and the tree may push at it for the
+whole time limit. The car, though, turns almost on the spot (turning radius L / tan(1.5) =
+0.11 m) and drives both ways, so reaching a place is very nearly a question of connectivity in
+(x, y, theta). This lattice answers it in a window: the states are the reference point on an
+`h` grid times `n_theta` headings, kept where the certified validity kernel accepts them; a
+state connects to its neighbours one heading step away (a turn on the spot) and one cell
+ahead or behind along its heading (a straight drive). Dijkstra from every lattice state in a
+goal square gives each state its cost-to-go and its next state toward the goal.
+
+The search asks it for targets: from a tree node, walk down the predecessor chain until the
+position is `reach` metres away and steer toward it, forward or backward as the chain drives.
+
+Robots with trailers are not covered (their trailer angles are not part of the lattice).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from mgmm_jax.robots.models import Robot
+from mgmm_jax.world.scene import Scene
+from mgmm_jax.world.sdf import SdfGrid, certified_valid
+
+TURN_COST = 0.1  # metres of path charged for one heading step (a turn on the spot)
+
+
+@dataclasses.dataclass
+class Lattice:
+    """Attributes:
+        origin: f64[2] position of cell (0, 0); h: cell size (m); n_theta: headings.
+        valid: bool[nx, ny, n_theta].
+        cost: f64[nx*ny*n_theta] cost-to-go to the goal (inf where no way, or invalid).
+        nxt: i64[nx*ny*n_theta] the next state toward the goal (-1 at a goal or no way).
+        goal: the goal index it was built for; goal_center, goal_half: f64[2] its square.
+    """
+
+    origin: np.ndarray
+    h: float
+    n_theta: int
+    valid: np.ndarray
+    cost: np.ndarray
+    nxt: np.ndarray
+    goal: int
+    goal_center: np.ndarray
+    goal_half: np.ndarray
+    _jump_tables: tuple | None = dataclasses.field(default=None, repr=False)
+
+    JUMP = 8  # moves per long jump of a walk (see `targets`)
+
+    @property
+    def shape(self):
+        return self.valid.shape
+
+    def contains(self, xy) -> np.ndarray:
+        """bool[M]: positions f[M,2] inside the window."""
+        ij = (np.asarray(xy, dtype=np.float64) - self.origin) / self.h
+        nx, ny, _ = self.shape
+        return (ij[:, 0] >= 0) & (ij[:, 0] <= nx - 1) & (ij[:, 1] >= 0) & (ij[:, 1] <= ny - 1)
+
+    def snap(self, states) -> np.ndarray:
+        """i64[M] the best lattice state of each robot state f[M, >=3] (inside the window):
+        of the nearest cell's headings within one step of the state's, the one with the
+        least cost-to-go (-1 where none is valid and connected)."""
+        nx, ny, nt = self.shape
+        s = np.asarray(states, dtype=np.float64)
+        i = np.clip(np.round((s[:, 0] - self.origin[0]) / self.h).astype(np.int64), 0, nx - 1)
+        j = np.clip(np.round((s[:, 1] - self.origin[1]) / self.h).astype(np.int64), 0, ny - 1)
+        k = np.round(s[:, 2] / (2.0 * np.pi / nt)).astype(np.int64) % nt
+        cand = np.stack([(i * ny + j) * nt + (k + dk) % nt for dk in (-1, 0, 1)], axis=1)
+        c = self.cost[cand]
+        best = np.argmin(c, axis=1)
+        out = cand[np.arange(len(s)), best]
+        return np.where(np.isfinite(c[np.arange(len(s)), best]), out, -1)
+
+    def _jumps(self):
+        """(next state, signed drive) one and JUMP moves down every chain (ends loop on
+        themselves), built on first use: a walk then takes ~reach / (JUMP h) numpy steps."""
+        if self._jump_tables is None:
+            nt = self.n_theta
+            flat = np.arange(len(self.nxt))
+            j1 = np.where(self.nxt >= 0, self.nxt, flat)
+            d = self._xy(j1) - self._xy(flat)
+            th = (flat % nt) * (2.0 * np.pi / nt)
+            # A move that keeps the heading drives: forward when it goes the heading's way.
+            d1 = np.where(j1 % nt == flat % nt, d[:, 0] * np.cos(th) + d[:, 1] * np.sin(th), 0.0)
+            j, dj = j1.astype(np.int32), d1.astype(np.float32)
+            for _ in range(int(np.log2(self.JUMP))):
+                j, dj = j[j], dj + dj[j]
+            self._jump_tables = (j1.astype(np.int32), d1.astype(np.float32), j, dj)
+        return self._jump_tables
+
+    def targets(self, states, reach):
+        """Targets for tree nodes: walk each node's lattice chain toward the goal until the
+        position is `reach` (m; scalar or per node) from where it started, or the chain ends.
+
+        Returns:
+            (xy f64[M,2], sign f64[M]: +1 where the walk drives forward on balance, -1
+            backward; ok bool[M]: the node had a lattice way to the goal).
+        """
+        j1, d1, jn, dn = self._jumps()
+        u = self.snap(states)
+        ok = u >= 0
+        cur = np.where(ok, u, 0)
+        start = self._xy(cur)
+        reach = np.broadcast_to(np.asarray(reach, dtype=np.float64), (len(cur),))
+        reach2 = reach * reach
+        drive = np.zeros(len(cur))
+        # Long jumps while they stay within reach, then single moves up to it.
+        for table, dtable, limit in ((jn, dn, 64), (j1, d1, self.JUMP)):
+            going = ok.copy()
+            for _ in range(limit):
+                nxt = table[cur]
+                going &= nxt != cur
+                if table is jn:
+                    going &= np.sum((self._xy(nxt) - start) ** 2, axis=1) < reach2
+                if not going.any():
+                    break
+                drive += np.where(going, dtable[cur], 0.0)
+                cur = np.where(going, nxt, cur)
+                if table is j1:
+                    going &= np.sum((self._xy(cur) - start) ** 2, axis=1) < reach2
+        end = self._xy(cur)
+        # A walk that ended at the goal heads for the nearest point 0.3 m inside the square
+        # (a node just outside it snaps to a goal state, and would get a target on itself).
+        at_goal = self.cost[cur] <= 1e-6
+        lo_g = self.goal_center - self.goal_half + 0.3
+        hi_g = self.goal_center + self.goal_half - 0.3
+        end = np.where(at_goal[:, None], np.clip(start, lo_g, hi_g), end)
+        # Stretched to `reach`: the steering stops within `arrive` of its target, and a
+        # target nearer than that would not move the robot at all.
+        d = end - start
+        norm = np.linalg.norm(d, axis=1)
+        stretch = np.where(norm > 1e-9, np.maximum(reach / np.maximum(norm, 1e-9), 1.0), 1.0)
+        return start + d * stretch[:, None], np.where(drive < 0.0, -1.0, 1.0), ok
+
+    def _xy(self, flat) -> np.ndarray:
+        _, ny, nt = self.shape
+        cell = np.asarray(flat) // nt
+        return self.origin + self.h * np.stack([cell // ny, cell % ny], axis=-1)
+
+
+def _heading_steps(n_theta: int):
+    """Per heading index: the (di, dj) cell step one cell ahead along it (king moves)."""
+    th = np.arange(n_theta) * (2.0 * np.pi / n_theta)
+    c, s = np.cos(th), np.sin(th)
+    m = np.maximum(np.abs(c), np.abs(s))
+    return np.round(c / m).astype(np.int64), np.round(s / m).astype(np.int64)
+
+
+def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
+                  exit_cost=None, h: float = 0.1, n_theta: int = 72,
+                  batch: int = 1 << 16) -> Lattice:
+    """The lattice of `window` = (xmin, ymin, xmax, ymax) with its cost-to-go to `goal`.
+
+    The goal's states inside the window cost 0. With `exit_cost` (a function from positions
+    f[M,2] to the guide's cost f64[M] from there to the goal), the states on the window's
+    border are exits at that cost too, so a window that does not hold the goal still leads
+    the robot out of a trap toward it (Dijkstra from one virtual source joined to them all).
+
+    Cost: ~0.6 s for a 14 x 14 m window at the defaults, half of it the validity kernel.
+    """
+    if robot.n_trailers:
+        raise ValueError("the lattice covers robots without trailers only")
+    x0, y0, x1, y1 = (float(v) for v in window)
+    xs = np.arange(x0, x1 + 1e-9, h)
+    ys = np.arange(y0, y1 + 1e-9, h)
+    nx, ny, nt = len(xs), len(ys), n_theta
+    n = nx * ny * nt
+    flat = np.arange(n)
+    cell = flat // nt
+    ci_all, cj_all = cell // ny, cell % ny
+    states = np.zeros((n, robot.dx), dtype=np.float32)
+    states[:, 0] = xs[ci_all]
+    states[:, 1] = ys[cj_all]
+    states[:, 2] = (flat % nt) * (2.0 * np.pi / nt)
+    valid = np.concatenate([certified_valid(sdf, robot, states[a:a + batch])
+                            for a in range(0, n, batch)])
+    del states
+    ids = np.flatnonzero(valid)
+    ci, cj, ck = ci_all[ids], cj_all[ids], ids % nt
+    rows, cols, w = [], [], []
+    # Turn on the spot: one heading step.
+    turn = (ci * ny + cj) * nt + (ck + 1) % nt
+    ok = valid[turn]
+    rows.append(ids[ok]), cols.append(turn[ok]), w.append(np.full(int(ok.sum()), TURN_COST))
+    # Drive one cell along the heading.
+    di, dj = _heading_steps(nt)
+    i2, j2 = ci + di[ck], cj + dj[ck]
+    inside = (i2 >= 0) & (i2 < nx) & (j2 >= 0) & (j2 < ny)
+    fwd = (np.clip(i2, 0, nx - 1) * ny + np.clip(j2, 0, ny - 1)) * nt + ck
+    ok = inside & valid[fwd]
+    rows.append(ids[ok]), cols.append(fwd[ok])
+    w.append(h * np.hypot(di[ck[ok]], dj[ck[ok]]))
+    # The virtual source (node n): the goal's states at cost 0, the border's at exit_cost.
+    cx, cy, hx, hy = (float(v) for v in scene.goals[goal])
+    in_goal = ((np.abs(xs[ci] - cx) < hx) & (np.abs(ys[cj] - cy) < hy))
+    src, src_w = [ids[in_goal]], [np.zeros(int(in_goal.sum()))]
+    if exit_cost is not None:
+        border = ~in_goal & ((ci == 0) | (ci == nx - 1) | (cj == 0) | (cj == ny - 1))
+        cells = np.unique(ids[border] // nt)
+        c = np.asarray(exit_cost(np.stack([xs[cells // ny], ys[cells % ny]], axis=1)),
+                       dtype=np.float64)
+        cost_of = dict(zip(cells.tolist(), c.tolist()))
+        b_ids = ids[border]
+        b_w = np.array([cost_of[v] for v in (b_ids // nt).tolist()])
+        fin = np.isfinite(b_w)
+        src.append(b_ids[fin]), src_w.append(np.maximum(b_w[fin], 1e-3))
+    src, src_w = np.concatenate(src), np.concatenate(src_w)
+    rows.append(np.full(len(src), n)), cols.append(src), w.append(np.maximum(src_w, 1e-9))
+    rows, cols, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
+    graph = csr_matrix((w, (rows, cols)), shape=(n + 1, n + 1))
+    if len(src) == 0:
+        cost = np.full(n, np.inf)
+        nxt = np.full(n, -1, dtype=np.int64)
+    else:
+        cost, pred = dijkstra(graph, directed=False, indices=n, return_predecessors=True)
+        cost, pred = cost[:n], pred[:n]
+        # The states joined to the virtual source are where a walk ends.
+        nxt = np.where((pred >= 0) & (pred < n), pred, -1).astype(np.int64)
+    lattice = Lattice(origin=np.array([x0, y0]), h=h, n_theta=nt,
+                      valid=valid.reshape(nx, ny, nt), cost=cost, nxt=nxt, goal=goal,
+                      goal_center=np.array([cx, cy]), goal_half=np.array([hx, hy]))
+    lattice._jumps()  # built here, so that the build's cost is counted as the build's
+    return lattice
