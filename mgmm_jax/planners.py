@@ -24,7 +24,7 @@ from mgmm_jax.planning.steer import MAX_GOALS
 from mgmm_jax.robots.models import Robot, make_robot
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene, load_scene
-from mgmm_jax.world.sdf import scene_sdf
+from mgmm_jax.world.sdf import certified_valid, scene_sdf
 
 
 def _dromos(scene, sdf, robot, start, seed, deadline, stats):
@@ -103,13 +103,15 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
         raise PlanningError(f"scene {scene.name!r} has {scene.n_goals} goals; the planners "
                             f"handle at most {MAX_GOALS}")
     start = robot.start_state(scene.start)
-    if not is_valid_exact(scene, robot, start[None])[0]:
-        raise PlanningError(
-            f"scene {scene.name!r}: the start state {np.round(start, 3).tolist()} is invalid for "
-            f"the {robot.name} (a body touches an obstacle or leaves the bounds)")
     t = time.perf_counter()
     sdf = scene_sdf(scene)
     stats["time_sdf"] = time.perf_counter() - t
+    # The grid's certificate settles a start clear of the obstacles; pymunk decides the rest
+    # (building its world costs ~25 ms, which the usual run then does not pay).
+    if not (certified_valid(sdf, robot, start[None])[0] or is_valid_exact(scene, robot, start[None])[0]):
+        raise PlanningError(
+            f"scene {scene.name!r}: the start state {np.round(start, 3).tolist()} is invalid for "
+            f"the {robot.name} (a body touches an obstacle or leaves the bounds)")
     traj, reason, debug = fn(scene, sdf, robot, start, seed, deadline, stats)
     if traj is None:
         sol = Solution.unsolved(scene.name, planner, robot.name, reason,

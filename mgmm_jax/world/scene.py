@@ -343,13 +343,15 @@ def validate_placement(scene: Scene, source: str = "<scene>") -> None:
                        f"{scene.bounds.tolist()}")
     if points_in_obstacles(np.array([[x, y]]), scene)[0]:
         raise ctx.fail("start.state", f"position ({x:g}, {y:g}) is inside an obstacle")
-    # Interior samples only: a goal whose free part is its boundary alone is covered.
+    # Interior samples only: a goal whose free part is its boundary alone is covered. A goal
+    # with a free centre is not (the usual case, one point each); the rest get the samples.
+    suspect = np.flatnonzero(points_in_obstacles(scene.goals[:, :2], scene))
     t = np.linspace(-1.0, 1.0, _GOAL_COVER_SAMPLES + 2)[1:-1]
     gx, gy = np.meshgrid(t, t)
     unit = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    pts = scene.goals[:, None, :2] + unit[None] * scene.goals[:, None, 2:]
-    covered = points_in_obstacles(pts.reshape(-1, 2), scene).reshape(len(scene.goals), -1)
-    for k in np.flatnonzero(covered.all(axis=1)):
+    pts = scene.goals[suspect, None, :2] + unit[None] * scene.goals[suspect, None, 2:]
+    covered = points_in_obstacles(pts.reshape(-1, 2), scene).reshape(len(suspect), len(unit))
+    for k in suspect[covered.all(axis=1)]:
         cx, cy = scene.goals[k, :2]
         raise ctx.fail(f"goals[{k}]", f"region centred at ({cx:g}, {cy:g}) is entirely "
                        "covered by obstacles")
