@@ -54,7 +54,8 @@ COLUMNS = (
     "length", "reason",
     # free columns
     "warm", "time_limit", "time_load", "time_sdf", "time_roadmap", "time_tours", "time_search",
-    "time_verify", "iterations", "tree_size", "groups", "extensions", "worker",
+    "time_verify", "iterations", "tree_size", "groups", "extensions", "rescues", "time_rescue",
+    "worker",
     "published_solved", "published_length", "published_time",
 )
 STAT_COLUMNS = ("time_sdf", "time_roadmap", "time_tours", "time_search", "time_verify",

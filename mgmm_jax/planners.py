@@ -1,7 +1,8 @@
 """The planner registry and `plan`, the one call that turns a scene into a verified solution.
 
     dromos          = grouped search + roadmap guide (planning/search.py, planning/roadmap.py)
-    sequential-rrt  = goals in one tour order from the root, kinodynamic RRT to each in turn
+    sequential-rrt  = goals in one tour order from the root (over roadmap distances), then a
+                      kinodynamic RRT to each in turn (planning/rrt.py)
 
 Every solved result has passed `verify` (exact geometry) before it is returned; a failure
 returns `solved=False` with `stats["reason"]` and does not raise. The one refusal that does
@@ -47,7 +48,14 @@ def _dromos(scene, sdf, robot, start, seed, deadline, stats):
 
 
 def _sequential_rrt(scene, sdf, robot, start, seed, deadline, stats):
-    res = sequential_rrt(scene, sdf, robot, start, seed, deadline, RRTConfig())
+    # The one tour at the root runs over the roadmap's shortest paths (as DROMOS's does), not
+    # straight lines through walls: in storage and maze scenes that order is much shorter.
+    t = time.perf_counter()
+    rm = build_roadmap(scene, sdf, robot, np.random.default_rng(seed), RoadmapConfig())
+    guide = RoadmapGuide(rm)
+    costs = (guide.start_costs(rm.start_vertex), guide.goal_distances())
+    stats["time_roadmap"] = time.perf_counter() - t
+    res = sequential_rrt(scene, sdf, robot, start, seed, deadline, RRTConfig(), costs)
     stats.update(time_search=res.seconds, iterations=res.iterations, tree_size=res.tree_size,
                  extensions=res.extensions, time_tours=res.tour_seconds, goals_done=res.goals_done)
     debug = {"tree": res.tree}

@@ -131,6 +131,17 @@ def test_convert_command(published_root, tmp_path, capsys):
     assert convert_main([str(tmp_path), str(tmp_path / "o2")]) == 2
 
 
+def test_convert_module_runs_without_warnings(published_root, tmp_path):
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-W", "error::RuntimeWarning", "-m", "mgmm_jax.convert",
+                          str(published_root), str(tmp_path / "out")],
+                         capture_output=True, text=True, check=False)
+    assert out.returncode == 0, out.stderr
+    assert "wrote 6 scenes" in out.stdout and "RuntimeWarning" not in out.stderr
+
+
 def test_convert_full_published_folder(shared_root, tmp_path):
     written = convert_folder(shared_root, tmp_path, families=["storage"], grids=[4])
     assert len(written) == 200

@@ -1,12 +1,13 @@
 """SequentialRRT, the seed's baseline: the goals in one fixed tour order taken at the root
-(the optimal open tour over straight-line distances), then a kinodynamic RRT to each goal in
-turn, with 5 % goal bias, on the same batched steering kernel and tree storage as DROMOS.
+(the optimal open tour, over the roadmap's shortest paths when `plan` runs it, over
+straight-line distances by default here), then a kinodynamic RRT to each goal in turn, with
+5 % goal bias, on the same batched steering kernel and tree storage as DROMOS.
 
 Each host iteration draws `batch` targets, finds each one's nearest tree node (positions;
 a KD-tree rebuilt as the tree doubles, plus brute force over the nodes added since), and
 extends all of them in one `steer_batch` call. When a node reaches the current goal, the
-next RRT grows from that node; the tree keeps every segment so the trajectory is read back
-through the parents.
+next RRT grows from the nodes of that batch that reached it (the hit and the steps after it);
+the tree keeps every segment so the trajectory is read back through the parents.
 """
 
 from __future__ import annotations
@@ -98,8 +99,13 @@ class _Candidates:
 
 
 def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: int,
-                   deadline: float, cfg: RRTConfig = RRTConfig()) -> RRTResult:
-    """Plan to every goal of `scene` in one fixed order, one RRT per goal."""
+                   deadline: float, cfg: RRTConfig = RRTConfig(),
+                   tour_costs=None) -> RRTResult:
+    """Plan to every goal of `scene` in one fixed order, one RRT per goal.
+
+    The order is the optimal open tour from the start over `tour_costs` = (f[G] start to
+    goal, f[G,G] goal to goal), by default straight-line distances.
+    """
     t0 = time.perf_counter()
     setup = SearchSetup.start(scene, robot, start_state, seed)
     rng, key, robot_dev, goals32, full, tree = (
@@ -107,9 +113,11 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
     start_state = tree.states[0]
     n_goals = scene.n_goals
     centres = scene.goals[:, :2]
-    tours = make_tour_solver(np.linalg.norm(centres[:, None] - centres[None], axis=-1))
-    order, _ = tours.tour(np.linalg.norm(centres - start_state[:2], axis=1),
-                          full & ~int(tree.reached[0]))
+    if tour_costs is None:
+        tour_costs = (np.linalg.norm(centres - start_state[:2], axis=1),
+                      np.linalg.norm(centres[:, None] - centres[None], axis=-1))
+    tours = make_tour_solver(np.asarray(tour_costs[1], dtype=np.float64))
+    order, _ = tours.tour(np.asarray(tour_costs[0], dtype=np.float64), full & ~int(tree.reached[0]))
     tour_seconds = time.perf_counter() - t0
     lo, hi = scene.bounds[:2], scene.bounds[2:]
     B, K = cfg.batch, cfg.max_steps
@@ -151,7 +159,12 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
             root = int(ids.reshape(-1)[got[0]])
             reached = int(tree.reached[root])
             pending = [g for g in pending if not (reached >> g) & 1]
-            cand = _Candidates(np.array([root]), tree.states[root:root + 1, :2])
+            # The next RRT grows from every node of this batch that got there with the same
+            # goals (the hit and the steps driven on after it): one node alone may be moving
+            # too fast toward an obstacle for any extension of it to be valid.
+            roots = ids.reshape(-1)[got]
+            roots = roots[tree.reached[roots] == reached]
+            cand = _Candidates(roots, tree.states[roots, :2])
             continue
         k = np.arange(K)[None, :]
         file_mask = (ids >= 0) & (((k + 1) % cfg.file_every == 0) | (k == steps[:, None] - 1))

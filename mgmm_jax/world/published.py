@@ -5,7 +5,7 @@ Layout: `Obstacles/<Scene>_<g>/<i>.txt`, `Instances/<Scene>CarNrGrids<g>/<i>.txt
 
 Also a command that converts a whole published folder to `mgmm-scene/1` files:
 
-    python -m mgmm_jax.world.published ../shared/data/paper-instances OUT_DIR [--families maze]
+    python -m mgmm_jax.convert ../shared/data/paper-instances OUT_DIR [--families maze]
 """
 
 from __future__ import annotations
@@ -187,7 +187,7 @@ def convert_folder(root, out_dir, families=None, grids=GRIDS, progress=None) -> 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m mgmm_jax.world.published",
+        prog="python -m mgmm_jax.convert",
         description="Convert the published paper instances to mgmm-scene/1 files.",
     )
     ap.add_argument("root", help="the paper-instances folder (Obstacles/, Instances/, ...)")
