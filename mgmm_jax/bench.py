@@ -59,7 +59,7 @@ COLUMNS = (
     "published_solved", "published_length", "published_time",
 )
 STAT_COLUMNS = ("time_sdf", "time_roadmap", "time_tours", "time_search", "time_verify",
-                "iterations", "tree_size", "groups", "extensions")
+                "iterations", "tree_size", "groups", "extensions", "rescues", "time_rescue")
 _PUBLISHED_NAME = re.compile(r"(random|curve|maze|storage)-(4|9|16)-(\d+)")
 
 

@@ -13,6 +13,10 @@ the group is selected. Each host iteration:
    new nodes into (possibly new) groups.
 
 It stops when a node has reached every goal, or at the time limit.
+
+A search that stalls (`SearchConfig.rescue_after` iterations without reaching more goals)
+starts the narrow-passage rescue: a heading-aware lattice (planning/lattice.py) over a
+window at the stuck front, which from then on steers part of every batch (`_Rescue`).
 """
 
 from __future__ import annotations
