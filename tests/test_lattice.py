@@ -59,7 +59,7 @@ def test_lattice_refuses_a_doorway_narrower_than_the_car():
     u = lat.snap(np.array([[7.0, 6.0, 0.0, 0.0, 0.0]]))
     # The west side connects only to the west border, which has an exit too: its cost is
     # finite but the walk leads west, never through the wall.
-    xy, sign, ok = lat.targets(np.array([[7.0, 6.0, 0.0, 0.0, 0.0]]), 3.0)
+    xy, _, ok = lat.targets(np.array([[7.0, 6.0, 0.0, 0.0, 0.0]]), 3.0)
     assert ok[0] and u[0] >= 0
     assert xy[0, 0] < 9.75
     # East of the wall, the states nearest the goal are not reachable from the west: the

@@ -74,16 +74,16 @@ class SearchConfig:
         file_every: every k-th step of an extension (and its last) is filed into a group;
             the steps between stay in the tree for the trajectory only.
         steer: the steering kernel's settings.
-        rescue_after: iterations (~1 s) without a node reaching more goals than before,
+        rescue_after: iterations (~0.5 s) without a node reaching more goals than before,
             after which the narrow-passage rescue starts (counted in iterations, not
-            seconds, so that a seed still gives one result):
-            a heading-aware lattice (planning/lattice.py; robots without trailers) over a
-            window at the heaviest group, and from then on `rescue_share` of every batch
-            extends that group's goal set's nodes in the window, picked by lattice
+            seconds, so that a seed still gives one result): a heading-aware lattice
+            (planning/lattice.py; robots without trailers) over a window where the heaviest
+            group's goal set came closest to its next goal, and from then on `rescue_share`
+            of every batch extends that goal set's nodes in the window, picked by lattice
             cost-to-go (softmin, `rescue_temperature` m), toward the position `reach`
             ~ U(rescue_reach) m down their lattice path, in the lattice's direction with
-            probability `rescue_follow_sign`. It ends when more goals are reached; a new
-            stall starts a new one.
+            probability `rescue_follow_sign`. It ends when the goal set gets its goal or
+            more goals are reached anywhere; a new stall starts a new one.
         rescue_window: the largest side (m) of a lattice window; rescue_margin (m) around
             the nodes (and the goal, when it is within rescue_goal_radius m).
     """
@@ -388,9 +388,9 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
             if gained > best_goals:
                 best_goals, last_gain_it, rescue_now = gained, it, None
             elif it - last_gain_it >= cfg.rescue_after and deadline - now > 1.5:
-                rescue_now = _start_rescue(lw)
-                rescues += 1
-                last_gain_it = it
+                started = _start_rescue(lw)
+                rescues += started is not None and started is not rescue_now
+                rescue_now, last_gain_it = started, it
                 rescue_s += time.perf_counter() - now
             elif rescue_now is not None:
                 if rescue_now.done(tree.reached[new_ids]):
