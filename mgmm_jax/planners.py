@@ -28,7 +28,8 @@ from mgmm_jax.world.scene import Scene, load_scene
 from mgmm_jax.world.sdf import certified_valid, scene_sdf
 
 
-def _dromos(scene, sdf, robot, start, seed, deadline, stats):
+def _roadmap_guide(scene, sdf, robot, seed, stats):
+    """The seeded roadmap and its guide (waypoints, goal distances), timed into `stats`."""
     t = time.perf_counter()
     rm = build_roadmap(scene, sdf, robot, np.random.default_rng(seed), RoadmapConfig())
     stats["time_roadmap"] = time.perf_counter() - t
@@ -36,6 +37,11 @@ def _dromos(scene, sdf, robot, start, seed, deadline, stats):
     t = time.perf_counter()
     guide = RoadmapGuide(rm)
     stats["time_tours"] = time.perf_counter() - t
+    return rm, guide
+
+
+def _dromos(scene, sdf, robot, start, seed, deadline, stats):
+    rm, guide = _roadmap_guide(scene, sdf, robot, seed, stats)
     res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, SearchConfig(),
                          deadline=deadline)
     stats["time_search"] = res.seconds
@@ -50,11 +56,8 @@ def _dromos(scene, sdf, robot, start, seed, deadline, stats):
 def _sequential_rrt(scene, sdf, robot, start, seed, deadline, stats):
     # The one tour at the root runs over the roadmap's shortest paths (as DROMOS's does), not
     # straight lines through walls: in storage and maze scenes that order is much shorter.
-    t = time.perf_counter()
-    rm = build_roadmap(scene, sdf, robot, np.random.default_rng(seed), RoadmapConfig())
-    guide = RoadmapGuide(rm)
+    rm, guide = _roadmap_guide(scene, sdf, robot, seed, stats)
     costs = (guide.start_costs(rm.start_vertex), guide.goal_distances())
-    stats["time_roadmap"] = time.perf_counter() - t
     res = sequential_rrt(scene, sdf, robot, start, seed, deadline, RRTConfig(), costs)
     stats.update(time_search=res.seconds, iterations=res.iterations, tree_size=res.tree_size,
                  extensions=res.extensions, time_tours=res.tour_seconds, goals_done=res.goals_done)

@@ -50,9 +50,24 @@ class Lattice:
     goal: int
     goal_center: np.ndarray
     goal_half: np.ndarray
-    _jump_tables: tuple | None = dataclasses.field(default=None, repr=False)
+    # (next state, signed drive) one and JUMP moves down every chain, derived from `nxt`.
+    jumps: tuple = dataclasses.field(init=False, repr=False)
 
     JUMP = 8  # moves per long jump of a walk (see `targets`)
+
+    def __post_init__(self):
+        # Chain ends loop on themselves, so a walk needs ~reach / (JUMP h) numpy steps.
+        nt = self.n_theta
+        flat = np.arange(len(self.nxt))
+        j1 = np.where(self.nxt >= 0, self.nxt, flat)
+        d = self._xy(j1) - self._xy(flat)
+        th = (flat % nt) * (2.0 * np.pi / nt)
+        # A move that keeps the heading drives: forward when it goes the heading's way.
+        d1 = np.where(j1 % nt == flat % nt, d[:, 0] * np.cos(th) + d[:, 1] * np.sin(th), 0.0)
+        j, dj = j1.astype(np.int32), d1.astype(np.float32)
+        for _ in range(int(np.log2(self.JUMP))):
+            j, dj = j[j], dj + dj[j]
+        self.jumps = (j1.astype(np.int32), d1.astype(np.float32), j, dj)
 
     @property
     def shape(self):
@@ -79,23 +94,6 @@ class Lattice:
         out = cand[np.arange(len(s)), best]
         return np.where(np.isfinite(c[np.arange(len(s)), best]), out, -1)
 
-    def _jumps(self):
-        """(next state, signed drive) one and JUMP moves down every chain (ends loop on
-        themselves), built on first use: a walk then takes ~reach / (JUMP h) numpy steps."""
-        if self._jump_tables is None:
-            nt = self.n_theta
-            flat = np.arange(len(self.nxt))
-            j1 = np.where(self.nxt >= 0, self.nxt, flat)
-            d = self._xy(j1) - self._xy(flat)
-            th = (flat % nt) * (2.0 * np.pi / nt)
-            # A move that keeps the heading drives: forward when it goes the heading's way.
-            d1 = np.where(j1 % nt == flat % nt, d[:, 0] * np.cos(th) + d[:, 1] * np.sin(th), 0.0)
-            j, dj = j1.astype(np.int32), d1.astype(np.float32)
-            for _ in range(int(np.log2(self.JUMP))):
-                j, dj = j[j], dj + dj[j]
-            self._jump_tables = (j1.astype(np.int32), d1.astype(np.float32), j, dj)
-        return self._jump_tables
-
     def targets(self, states, reach):
         """Targets for tree nodes: walk each node's lattice chain toward the goal until the
         position is `reach` (m; scalar or per node) from where it started, or the chain ends.
@@ -104,7 +102,7 @@ class Lattice:
             (xy f64[M,2], sign f64[M]: +1 where the walk drives forward on balance, -1
             backward; ok bool[M]: the node had a lattice way to the goal).
         """
-        j1, d1, jn, dn = self._jumps()
+        j1, d1, jn, dn = self.jumps
         u = self.snap(states)
         ok = u >= 0
         cur = np.where(ok, u, 0)
@@ -112,20 +110,29 @@ class Lattice:
         reach = np.broadcast_to(np.asarray(reach, dtype=np.float64), (len(cur),))
         reach2 = reach * reach
         drive = np.zeros(len(cur))
-        # Long jumps while they stay within reach, then single moves up to it.
-        for table, dtable, limit in ((jn, dn, 64), (j1, d1, self.JUMP)):
-            going = ok.copy()
-            for _ in range(limit):
-                nxt = table[cur]
-                going &= nxt != cur
-                if table is jn:
-                    going &= np.sum((self._xy(nxt) - start) ** 2, axis=1) < reach2
-                if not going.any():
-                    break
-                drive += np.where(going, dtable[cur], 0.0)
-                cur = np.where(going, nxt, cur)
-                if table is j1:
-                    going &= np.sum((self._xy(cur) - start) ** 2, axis=1) < reach2
+
+        def within(x):
+            return np.sum((self._xy(x) - start) ** 2, axis=1) < reach2
+
+        # Long jumps while a jump's end stays within reach ...
+        going = ok.copy()
+        for _ in range(64):
+            nxt = jn[cur]
+            going &= (nxt != cur) & within(nxt)
+            if not going.any():
+                break
+            drive += np.where(going, dn[cur], 0.0)
+            cur = np.where(going, nxt, cur)
+        # ... then single moves until it is reached.
+        going = ok.copy()
+        for _ in range(self.JUMP):
+            nxt = j1[cur]
+            going &= nxt != cur
+            if not going.any():
+                break
+            drive += np.where(going, d1[cur], 0.0)
+            cur = np.where(going, nxt, cur)
+            going &= within(cur)
         end = self._xy(cur)
         # A walk that ended at the goal heads for the nearest point 0.3 m inside the square
         # (a node just outside it snaps to a goal state, and would get a target on itself).
@@ -204,12 +211,11 @@ def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
     src, src_w = [ids[in_goal]], [np.zeros(int(in_goal.sum()))]
     if exit_cost is not None:
         border = ~in_goal & ((ci == 0) | (ci == nx - 1) | (cj == 0) | (cj == ny - 1))
-        cells = np.unique(ids[border] // nt)
+        b_ids = ids[border]
+        cells, of_cell = np.unique(b_ids // nt, return_inverse=True)
         c = np.asarray(exit_cost(np.stack([xs[cells // ny], ys[cells % ny]], axis=1)),
                        dtype=np.float64)
-        cost_of = dict(zip(cells.tolist(), c.tolist()))
-        b_ids = ids[border]
-        b_w = np.array([cost_of[v] for v in (b_ids // nt).tolist()])
+        b_w = c[of_cell]
         fin = np.isfinite(b_w)
         src.append(b_ids[fin]), src_w.append(np.maximum(b_w[fin], 1e-3))
     src, src_w = np.concatenate(src), np.concatenate(src_w)
@@ -224,8 +230,6 @@ def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
         cost, pred = cost[:n], pred[:n]
         # The states joined to the virtual source are where a walk ends.
         nxt = np.where((pred >= 0) & (pred < n), pred, -1).astype(np.int64)
-    lattice = Lattice(origin=np.array([x0, y0]), h=h, n_theta=nt,
-                      valid=valid.reshape(nx, ny, nt), cost=cost, nxt=nxt, goal=goal,
-                      goal_center=np.array([cx, cy]), goal_half=np.array([hx, hy]))
-    lattice._jumps()  # built here, so that the build's cost is counted as the build's
-    return lattice
+    return Lattice(origin=np.array([x0, y0]), h=h, n_theta=nt, valid=valid.reshape(nx, ny, nt),
+                   cost=cost, nxt=nxt, goal=goal, goal_center=np.array([cx, cy]),
+                   goal_half=np.array([hx, hy]))

@@ -217,6 +217,7 @@ def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, 
     Returns:
         (ids i64[B,K] new node per step or -1, masks i64[B,K] goals reached, steps i32[B]).
     """
+    # Always an array, never None: one compiled kernel whether or not a rescue steers.
     signs = np.zeros(len(parents), np.float32) if signs is None else np.asarray(signs, np.float32)
     out = steer_iteration(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), key,
                           np.uint32(index), steer_cfg, max_steps, goals, signs)
