@@ -68,8 +68,10 @@ def test_group_bookkeeping_invariants(maze_scene):
     assert np.all(tree.parent[1:n] < np.arange(1, n)) and tree.parent[0] == -1
     full = (1 << maze_scene.n_goals) - 1
     seen = set()
-    for gid, (region, unreached) in enumerate(zip(g.region, g.unreached)):
-        assert g.ids[(region, unreached)] == gid
+    assert len(g.ids) == len(g)
+    for gid, (region, unreached) in enumerate(zip(g.region[: len(g)], g.unreached[: len(g)])):
+        assert g.ids[g.key(int(region), int(unreached))] == gid
+        assert g.size[gid] == len(g.nodes[gid])
         nodes = np.asarray(g.nodes[gid])
         assert len(nodes) and not (set(nodes.tolist()) & seen)  # groups partition the nodes
         seen |= set(nodes.tolist())

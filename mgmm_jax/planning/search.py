@@ -56,8 +56,9 @@ class Guide(Protocol):
     def goal_distances(self) -> np.ndarray:
         """f64[G,G] guide cost between goals (the tour table's input)."""
 
-    def waypoint(self, region: int, goal: int) -> np.ndarray:
-        """f64[2] the point to steer toward, ahead along the guide path to `goal`."""
+    def waypoint(self, region, goal) -> np.ndarray:
+        """f64[..., 2] the point to steer toward from `region`, ahead along the guide path
+        to `goal` (ints, or i64 arrays of one shape)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +90,7 @@ class SearchConfig:
     """
 
     batch: int = 64
-    max_steps: int = 30
+    max_steps: int = 40
     groups_per_iter: int = 16
     explore: float = 0.1
     explore_radius: float = 5.0
@@ -123,18 +124,68 @@ class SearchResult:
 
 
 class _Groups:
-    """Group bookkeeping: key -> id, and per id its nodes, weight, tour."""
+    """Group bookkeeping in growable numpy arrays, one row per group id, and per group the
+    list of its nodes. `ids` maps a group's key (`key(region, unreached)`) to its id."""
 
-    def __init__(self):
-        self.ids: dict[tuple[int, int], int] = {}
+    def __init__(self, n_goals: int, guide: Guide, tours, capacity: int = 1024):
+        self.n_goals, self.full, self.guide, self.tours = n_goals, (1 << n_goals) - 1, guide, tours
+        self.ids: dict[int, int] = {}
         self.nodes: list[list[int]] = []
-        self.log_weight: list[float] = []  # log of the published weight (no underflow)
-        self.first_goal: list[int] = []
-        self.region: list[int] = []
-        self.unreached: list[int] = []
+        self.log_weight = np.zeros(capacity)  # log of the published weight (no underflow)
+        self.first_goal = np.zeros(capacity, dtype=np.int64)
+        self.region = np.zeros(capacity, dtype=np.int64)
+        self.unreached = np.zeros(capacity, dtype=np.int64)
+        self.size = np.zeros(capacity, dtype=np.int64)  # len(nodes[gid])
 
     def __len__(self) -> int:
         return len(self.nodes)
+
+    def key(self, region, unreached):
+        """The dictionary key of groups (region, unreached): one integer (arrays work)."""
+        return region << self.n_goals | unreached
+
+    def add(self, region: np.ndarray, unreached: np.ndarray, first_goal: np.ndarray,
+            log_weight: np.ndarray) -> np.ndarray:
+        """Create one empty group per row; returns their ids."""
+        n0, m = len(self), len(region)
+        if n0 + m > len(self.size):
+            cap = max(2 * len(self.size), n0 + m)
+            for name in ("log_weight", "first_goal", "region", "unreached", "size"):
+                old = getattr(self, name)
+                new = np.zeros(cap, dtype=old.dtype)
+                new[:n0] = old[:n0]
+                setattr(self, name, new)
+        gids = np.arange(n0, n0 + m)
+        for name, v in (("log_weight", log_weight), ("first_goal", first_goal),
+                        ("region", region), ("unreached", unreached)):
+            getattr(self, name)[gids] = v
+        self.ids.update(zip(self.key(region, unreached).tolist(), gids.tolist()))
+        self.nodes.extend([] for _ in range(m))
+        return gids
+
+    def file(self, tree: MotionTree, nodes: np.ndarray) -> None:
+        """File tree nodes into their groups, creating the groups that are new: a new
+        group's tour is read from the tour table at its region, and its weight is the
+        log of the published 1e10 / (cost * 2^(1 + #unreached))."""
+        regions = self.guide.region(tree.states[nodes, :2].astype(np.float64))
+        # One dictionary step per distinct (region, unreached) key, not per node.
+        keys, inverse, counts = np.unique(self.key(regions.astype(np.int64), self.full & ~tree.reached[nodes]),
+                                          return_inverse=True, return_counts=True)
+        gids = np.array([self.ids.get(k, -1) for k in keys.tolist()])
+        new = np.flatnonzero(gids < 0)
+        if len(new):
+            reg, unr = keys[new] >> self.n_goals, keys[new] & self.full
+            first, cost = self.tours.first_goals(self.guide.start_costs(reg), unr)
+            # The guide sees no way: keep the group, at the lowest weight.
+            cost = np.where(np.isfinite(cost), np.maximum(cost, 1e-3), 1e6)
+            logw = _LOG_1E10 - np.log(cost) - _LOG2 * (1 + np.bitwise_count(unr))
+            gids[new] = self.add(reg, unr, first, logw)
+        order = np.argsort(inverse, kind="stable")
+        bounds = np.concatenate([[0], np.cumsum(counts)]).tolist()
+        members = nodes[order].tolist()
+        for k, gid in enumerate(gids.tolist()):
+            self.nodes[gid].extend(members[bounds[k]:bounds[k + 1]])
+        self.size[gids] += counts
 
 
 class _Rescue:
@@ -221,7 +272,7 @@ def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, 
     signs = np.zeros(len(parents), np.float32) if signs is None else np.asarray(signs, np.float32)
     out = steer_iteration(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), key,
                           np.uint32(index), steer_cfg, max_steps, goals, signs)
-    states, controls, dts, steps, _, hits = jax.device_get(out)
+    states, controls, dts, steps, _, hits = jax.device_get((*out[:4], None, out[5]))
     masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
     ids = tree.add_chains(parents, states, controls, dts, steps, masks)
     return ids, masks, steps
@@ -240,44 +291,11 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     n_goals = scene.n_goals
     tours = make_tour_solver(guide.goal_distances())
     lo, hi = scene.bounds[:2], scene.bounds[2:]
-    groups = _Groups()
-
-    def file_nodes(nodes: np.ndarray) -> None:
-        regions = guide.region(tree.states[nodes, :2].astype(np.float64))
-        unreached = full & ~tree.reached[nodes]
-        # One dictionary step per distinct (region, unreached) key, not per node.
-        keys, inverse = np.unique(regions.astype(np.int64) << n_goals | unreached,
-                                  return_inverse=True)
-        order = np.argsort(inverse, kind="stable")
-        bounds = np.searchsorted(inverse[order], np.arange(len(keys) + 1))
-        gids = np.array([groups.ids.get((k >> n_goals, k & full), -1) for k in keys.tolist()])
-        new = np.flatnonzero(gids < 0)
-        if len(new):
-            reg, unr = keys[new] >> n_goals, keys[new] & full
-            first, cost = tours.first_goals(guide.start_costs(reg), unr)
-            # The guide sees no way: keep the group, at the lowest weight.
-            cost = np.where(np.isfinite(cost), np.maximum(cost, 1e-3), 1e6)
-            n_unr = np.zeros(len(new))
-            for b in range(n_goals):
-                n_unr += (unr >> b) & 1
-            # log of the published weight 1e10 / (cost * 2^(1 + #unreached))
-            logw = _LOG_1E10 - np.log(cost) - _LOG2 * (1 + n_unr)
-            for q, k in enumerate(new.tolist()):
-                gid = len(groups)
-                region, u = int(reg[q]), int(unr[q])
-                groups.ids[(region, u)] = gid
-                groups.nodes.append([])
-                groups.log_weight.append(float(logw[q]))
-                groups.first_goal.append(int(first[q]))
-                groups.region.append(region)
-                groups.unreached.append(u)
-                gids[k] = gid
-        for k, gid in enumerate(gids.tolist()):
-            groups.nodes[gid].extend(nodes[order[bounds[k]:bounds[k + 1]]].tolist())
+    groups = _Groups(n_goals, guide, tours)
 
     if root_mask == full:
         return SearchResult(True, tree, 0, 0, 0, seconds=time.perf_counter() - t0)
-    file_nodes(np.array([0]))
+    groups.file(tree, np.array([0]))
     B, K = cfg.batch, cfg.max_steps
     # A search still running after a second asks once whether a goal is provably out of
     # reach (world/reach.py, ~10 ms); the fast majority of runs never pays for it.
@@ -302,13 +320,13 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         # set's nodes came closest to the goal by the guide (the stuck front; the heaviest
         # group itself may be a fresh one elsewhere, its weight not yet discounted).
         top = int(np.argmax(lw))
-        goal, unreached = groups.first_goal[top], groups.unreached[top]
+        goal, unreached = int(groups.first_goal[top]), int(groups.unreached[top])
         if goal < 0:
             return None
-        same = [gid for gid in range(len(groups))
-                if groups.unreached[gid] == unreached and groups.first_goal[gid] == goal]
-        closest = guide.start_costs(np.asarray([groups.region[gid] for gid in same]))[:, goal]
-        gid = same[int(np.argmin(closest))]
+        n = len(groups)
+        same = np.flatnonzero((groups.unreached[:n] == unreached) & (groups.first_goal[:n] == goal))
+        closest = guide.start_costs(groups.region[same])[:, goal]
+        gid = int(same[np.argmin(closest)])
         xy = tree.states[groups.nodes[gid][-200:], :2].astype(np.float64)
         if (rescue_now is not None and rescue_now.unreached == unreached
                 and rescue_now.lattice.goal == goal
@@ -338,33 +356,30 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
             blocked = unreachable_goals(scene, sdf, robot)
             if blocked:
                 return _unreachable(blocked)
-        lw = np.asarray(groups.log_weight)
+        lw = groups.log_weight[: len(groups)]
         m = min(len(lw), cfg.groups_per_iter)
         top = np.argpartition(-lw, m - 1)[:m] if m < len(lw) else np.arange(len(lw))
-        # Share the batch among the chosen groups in proportion to their weight.
+        # Share the batch among the chosen groups in proportion to their weight; each
+        # extension takes a random node of its group and a target near the group's waypoint
+        # (anywhere, for a group whose guide sees no next goal).
         share = np.exp(lw[top] - lw[top].max())
         share /= share.sum()
         n_r = round(B * cfg.rescue_share) if rescue_now is not None and rescue_now.size else 0
         counts = rng.multinomial(B - n_r, share)
+        gid = np.repeat(top, counts)
+        pick = (rng.random(len(gid)) * groups.size[gid]).astype(np.int64)
         parents = np.empty(B, dtype=np.int64)
+        parents[: len(gid)] = [groups.nodes[g][i] for g, i in zip(gid.tolist(), pick.tolist())]
+        goal = groups.first_goal[gid]
+        r = cfg.target_noise * np.sqrt(rng.random(len(gid)))
+        a = rng.uniform(0.0, 2.0 * np.pi, len(gid))
         targets = np.empty((B, 2))
-        pos = 0
-        for gid, n in zip(top.tolist(), counts.tolist()):
-            if n == 0:
-                continue
-            nodes = groups.nodes[gid]
-            pick = rng.integers(len(nodes), size=n)
-            parents[pos:pos + n] = [nodes[i] for i in pick.tolist()]
-            goal = groups.first_goal[gid]
-            if goal >= 0:
-                wp = guide.waypoint(groups.region[gid], goal)
-                r = cfg.target_noise * np.sqrt(rng.random(n))
-                a = rng.uniform(0.0, 2.0 * np.pi, n)
-                targets[pos:pos + n] = wp + np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
-            else:
-                targets[pos:pos + n] = rng.uniform(lo, hi, (n, 2))
-            groups.log_weight[gid] += n * log_discount
-            pos += n
+        targets[: len(gid)] = (guide.waypoint(groups.region[gid], np.maximum(goal, 0))
+                               + np.stack([r * np.cos(a), r * np.sin(a)], axis=1))
+        lost = np.flatnonzero(goal < 0)
+        if len(lost):
+            targets[lost] = rng.uniform(lo, hi, (len(lost), 2))
+        groups.log_weight[top] += counts * log_discount
         explore = rng.random(B) < cfg.explore
         explore[B - n_r:] = False
         n_exp = int(explore.sum())
@@ -409,7 +424,7 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         k = np.arange(K)[None, :]
         file_mask = (ids >= 0) & (((k + 1) % cfg.file_every == 0) | (k == steps[:, None] - 1))
         if file_mask.any():
-            file_nodes(ids[file_mask])
+            groups.file(tree, ids[file_mask])
     return SearchResult(False, tree, -1, it, len(groups), reason="time_limit",
                         seconds=time.perf_counter() - t0, extensions=extensions, table=groups,
                         rescues=rescues, rescue_seconds=rescue_s)
@@ -474,5 +489,5 @@ class RoadmapGuide:
     def goal_distances(self) -> np.ndarray:
         return self._dist[:, self.rm.goal_vertex].T.copy()
 
-    def waypoint(self, region: int, goal: int) -> np.ndarray:
+    def waypoint(self, region, goal) -> np.ndarray:
         return self.rm.xy[self._wp[goal, region]]

@@ -61,20 +61,24 @@ class MotionTree:
             i64[B, K] the index of each new node (-1 where k >= steps[b]).
         """
         steps = np.asarray(steps)
-        b_idx, k_idx = np.nonzero(np.arange(states.shape[1] - 1)[None, :] < steps[:, None])
-        n = len(b_idx)
-        ids = np.full(steps.shape + (states.shape[1] - 1,), -1, dtype=np.int64)
+        k_max = states.shape[1] - 1
+        live = np.arange(k_max)[None, :] < steps[:, None]  # [B, K]
+        n = int(steps.sum())
+        ids = np.full(live.shape, -1, dtype=np.int64)
         if n == 0:
             return ids
         self._grow(self.size + n)
-        new = self.size + np.arange(n)
-        ids[b_idx, k_idx] = new
-        prev = np.where(k_idx == 0, np.asarray(parents)[b_idx], ids[b_idx, np.maximum(k_idx - 1, 0)])
-        self.states[new] = states[b_idx, k_idx + 1]
-        self.parent[new] = prev
-        self.control[new] = controls[b_idx, k_idx]
-        self.dt[new] = dts[b_idx, k_idx]
-        self.reached[new] = reached_masks[b_idx, k_idx]
+        new = slice(self.size, self.size + n)
+        # Boolean masks keep the row-major (extension, step) order: each chain is contiguous.
+        ids[live] = np.arange(self.size, self.size + n)
+        prev = np.empty_like(ids)
+        prev[:, 0] = parents
+        prev[:, 1:] = ids[:, :-1]
+        self.states[new] = states[:, 1:][live]
+        self.parent[new] = prev[live]
+        self.control[new] = controls[live]
+        self.dt[new] = dts[live]
+        self.reached[new] = reached_masks[live]
         self.size += n
         return ids
 
