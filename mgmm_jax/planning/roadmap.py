@@ -139,7 +139,10 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
     fin = np.isfinite(d)
     # Each unordered pair once, whether one or both ends chose it (1-D keys sort fast).
     lo, hi = np.minimum(i[fin], j[fin]), np.maximum(i[fin], j[fin])
-    key = np.unique(lo.astype(np.int64) * len(xy) + hi)
+    # Each undirected edge once. A sort and a neighbour compare, not np.unique: numpy 2.4's
+    # np.unique took 10-100 ms on these ~75k keys, the sort ~1 ms.
+    key = np.sort(lo.astype(np.int64) * len(xy) + hi)
+    key = key[np.concatenate([[True], key[1:] != key[:-1]])]
     pairs = np.stack([key // len(xy), key % len(xy)], axis=1)
     if len(pairs):
         a, b = xy[pairs[:, 0]], xy[pairs[:, 1]]

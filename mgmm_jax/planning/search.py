@@ -65,7 +65,9 @@ class Guide(Protocol):
 class SearchConfig:
     """Attributes:
         batch: extensions per host iteration (one steer call).
-        max_steps: control steps per extension.
+        max_steps: control steps per extension (40 = 4 s of driving; measured against 30
+            and 50: a search's iterations are bound by how far the tree reaches per step,
+            storage-15 took 162 iterations at 30 steps and 94 at 40, ~0.1 s less).
         groups_per_iter: at most this many groups share a batch.
         explore: probability of a random target near the node instead of a guide waypoint
             (within `explore_radius`; local targets get a stuck node out where a target
@@ -168,9 +170,13 @@ class _Groups:
         group's tour is read from the tour table at its region, and its weight is the
         log of the published 1e10 / (cost * 2^(1 + #unreached))."""
         regions = self.guide.region(tree.states[nodes, :2].astype(np.float64))
-        # One dictionary step per distinct (region, unreached) key, not per node.
-        keys, inverse, counts = np.unique(self.key(regions.astype(np.int64), self.full & ~tree.reached[nodes]),
-                                          return_inverse=True, return_counts=True)
+        # One dictionary step per distinct (region, unreached) key, not per node: the nodes
+        # sorted by key (stable: filing order within a group), then one run per key.
+        key = self.key(regions.astype(np.int64), self.full & ~tree.reached[nodes])
+        order = np.argsort(key, kind="stable")
+        key = key[order]
+        start = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
+        keys, counts = key[start], np.diff(np.append(start, len(key)))
         gids = np.array([self.ids.get(k, -1) for k in keys.tolist()])
         new = np.flatnonzero(gids < 0)
         if len(new):
@@ -180,8 +186,7 @@ class _Groups:
             cost = np.where(np.isfinite(cost), np.maximum(cost, 1e-3), 1e6)
             logw = _LOG_1E10 - np.log(cost) - _LOG2 * (1 + np.bitwise_count(unr))
             gids[new] = self.add(reg, unr, first, logw)
-        order = np.argsort(inverse, kind="stable")
-        bounds = np.concatenate([[0], np.cumsum(counts)]).tolist()
+        bounds = [*start.tolist(), len(key)]
         members = nodes[order].tolist()
         for k, gid in enumerate(gids.tolist()):
             self.nodes[gid].extend(members[bounds[k]:bounds[k + 1]])

@@ -166,8 +166,12 @@ def polygon_self_intersects(poly: np.ndarray) -> bool:
     """True if two non-adjacent edges of the closed polygon touch or cross."""
     n = len(poly)
     a, b = poly, np.roll(poly, -1, axis=0)
-    i, j = np.triu_indices(n, k=2)
-    keep = ~((i == 0) & (j == n - 1))  # first and last edges are adjacent
+    # Only edge pairs whose bounding boxes touch can meet: one O(n^2) boolean test, then the
+    # exact test on those few pairs (published polygons have up to ~200 vertices).
+    (x0, y0), (x1, y1) = np.minimum(a, b).T, np.maximum(a, b).T
+    i, j = np.nonzero((x0[:, None] <= x1) & (x0 <= x1[:, None]) & (y0[:, None] <= y1) & (y0 <= y1[:, None]))
+    # Adjacent edges (j == i + 1, and the first with the last) share a vertex: not a crossing.
+    keep = (j >= i + 2) & ~((i == 0) & (j == n - 1))
     i, j = i[keep], j[keep]
     if len(i) == 0:
         return False
@@ -191,7 +195,6 @@ def polygon_self_intersects(poly: np.ndarray) -> bool:
         t1 = t0 + np.einsum("ij,ij->i", s, r) / np.where(rr > 0, rr, 1)
         lo, hi = np.minimum(t0, t1), np.maximum(t0, t1)
         proper |= collinear & (hi >= 0) & (lo <= 1)
-    # Adjacent edges (j == i + 1) share a vertex by construction and were excluded.
     return bool(proper.any())
 
 
