@@ -71,7 +71,7 @@ def test_group_bookkeeping_invariants(maze_scene):
     assert len(g.ids) == len(g)
     for gid, (region, unreached) in enumerate(zip(g.region[: len(g)], g.unreached[: len(g)])):
         assert g.ids[g.key(int(region), int(unreached))] == gid
-        assert g.size[gid] == len(g.nodes[gid])
+        assert g.n_nodes[gid] == len(g.nodes[gid])
         nodes = np.asarray(g.nodes[gid])
         assert len(nodes) and not (set(nodes.tolist()) & seen)  # groups partition the nodes
         seen |= set(nodes.tolist())

@@ -137,7 +137,7 @@ class _Groups:
         self.first_goal = np.zeros(capacity, dtype=np.int64)
         self.region = np.zeros(capacity, dtype=np.int64)
         self.unreached = np.zeros(capacity, dtype=np.int64)
-        self.size = np.zeros(capacity, dtype=np.int64)  # len(nodes[gid])
+        self.n_nodes = np.zeros(capacity, dtype=np.int64)  # len(nodes[gid])
 
     def __len__(self) -> int:
         return len(self.nodes)
@@ -150,9 +150,9 @@ class _Groups:
             log_weight: np.ndarray) -> np.ndarray:
         """Create one empty group per row; returns their ids."""
         n0, m = len(self), len(region)
-        if n0 + m > len(self.size):
-            cap = max(2 * len(self.size), n0 + m)
-            for name in ("log_weight", "first_goal", "region", "unreached", "size"):
+        if n0 + m > len(self.n_nodes):
+            cap = max(2 * len(self.n_nodes), n0 + m)
+            for name in ("log_weight", "first_goal", "region", "unreached", "n_nodes"):
                 old = getattr(self, name)
                 new = np.zeros(cap, dtype=old.dtype)
                 new[:n0] = old[:n0]
@@ -190,7 +190,7 @@ class _Groups:
         members = nodes[order].tolist()
         for k, gid in enumerate(gids.tolist()):
             self.nodes[gid].extend(members[bounds[k]:bounds[k + 1]])
-        self.size[gids] += counts
+        self.n_nodes[gids] += counts
 
 
 class _Rescue:
@@ -277,7 +277,8 @@ def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, 
     signs = np.zeros(len(parents), np.float32) if signs is None else np.asarray(signs, np.float32)
     out = steer_iteration(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), key,
                           np.uint32(index), steer_cfg, max_steps, goals, signs)
-    states, controls, dts, steps, _, hits = jax.device_get((*out[:4], None, out[5]))
+    states, controls, dts, steps, _, hits = out
+    states, controls, dts, steps, hits = jax.device_get((states, controls, dts, steps, hits))
     masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
     ids = tree.add_chains(parents, states, controls, dts, steps, masks)
     return ids, masks, steps
@@ -372,7 +373,7 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         n_r = round(B * cfg.rescue_share) if rescue_now is not None and rescue_now.size else 0
         counts = rng.multinomial(B - n_r, share)
         gid = np.repeat(top, counts)
-        pick = (rng.random(len(gid)) * groups.size[gid]).astype(np.int64)
+        pick = (rng.random(len(gid)) * groups.n_nodes[gid]).astype(np.int64)
         parents = np.empty(B, dtype=np.int64)
         parents[: len(gid)] = [groups.nodes[g][i] for g, i in zip(gid.tolist(), pick.tolist())]
         goal = groups.first_goal[gid]
