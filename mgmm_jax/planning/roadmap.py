@@ -137,10 +137,9 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
     j = nbr[:, 1:].reshape(-1)
     d = dist[:, 1:].reshape(-1)
     fin = np.isfinite(d)
-    # Each unordered pair once, whether one or both ends chose it (1-D keys sort fast).
+    # Each unordered pair once, whether one or both ends chose it: a sort of 1-D keys and a
+    # neighbour compare (numpy 2.4's np.unique took 10-100 ms on these ~75k keys, this ~1 ms).
     lo, hi = np.minimum(i[fin], j[fin]), np.maximum(i[fin], j[fin])
-    # Each undirected edge once. A sort and a neighbour compare, not np.unique: numpy 2.4's
-    # np.unique took 10-100 ms on these ~75k keys, the sort ~1 ms.
     key = np.sort(lo.astype(np.int64) * len(xy) + hi)
     key = key[np.concatenate([[True], key[1:] != key[:-1]])]
     pairs = np.stack([key // len(xy), key % len(xy)], axis=1)
