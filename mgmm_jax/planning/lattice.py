@@ -57,17 +57,25 @@ class Lattice:
 
     def __post_init__(self):
         # Chain ends loop on themselves, so a walk needs ~reach / (JUMP h) numpy steps.
-        nt = self.n_theta
-        flat = np.arange(len(self.nxt))
-        j1 = np.where(self.nxt >= 0, self.nxt, flat)
-        d = self._xy(j1) - self._xy(flat)
-        th = (flat % nt) * (2.0 * np.pi / nt)
-        # A move that keeps the heading drives: forward when it goes the heading's way.
-        d1 = np.where(j1 % nt == flat % nt, d[:, 0] * np.cos(th) + d[:, 1] * np.sin(th), 0.0)
-        j, dj = j1.astype(np.int32), d1.astype(np.float32)
+        nt, ny = self.n_theta, self.shape[1]
+        j1 = np.arange(len(self.nxt), dtype=np.int32)
+        d1 = np.zeros(len(self.nxt), dtype=np.float32)
+        u = np.flatnonzero(self.nxt >= 0)
+        v = self.nxt[u]
+        j1[u] = v
+        # A move that keeps the heading drives one cell ahead or behind: its progress along
+        # the heading is +-h (di cos + dj sin) (cell arithmetic, over the moving states only).
+        drive = u % nt == v % nt
+        u, v = u[drive], v[drive]
+        di, dj = _heading_steps(nt)
+        k = u % nt
+        th = k * (2.0 * np.pi / nt)
+        ahead = v // nt - u // nt == di[k] * ny + dj[k]
+        d1[u] = np.where(ahead, self.h, -self.h) * (di[k] * np.cos(th) + dj[k] * np.sin(th))
+        j, dj = j1, d1
         for _ in range(int(np.log2(self.JUMP))):
             j, dj = j[j], dj + dj[j]
-        self.jumps = (j1.astype(np.int32), d1.astype(np.float32), j, dj)
+        self.jumps = (j1, d1, j, dj)
 
     @property
     def shape(self):
@@ -171,7 +179,8 @@ def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
     border are exits at that cost too, so a window that does not hold the goal still leads
     the robot out of a trap toward it (Dijkstra from one virtual source joined to them all).
 
-    Cost: ~0.6 s for a 14 x 14 m window at the defaults, half of it the validity kernel.
+    Cost: ~0.5 s for a 14 x 14 m window at the defaults (1.4M states), the validity kernel
+    and Dijkstra ~0.15 s each.
     """
     if robot.n_trailers:
         raise ValueError("the lattice covers robots without trailers only")
