@@ -125,6 +125,13 @@ class SearchResult:
     rescue_seconds: float = 0.0  # time spent building their lattices
 
 
+def _in_disc(rng: np.random.Generator, radius: float, n: int) -> np.ndarray:
+    """f64[n, 2] offsets uniform over the disc of `radius` around the origin."""
+    r = radius * np.sqrt(rng.random(n))
+    a = rng.uniform(0.0, 2.0 * np.pi, n)
+    return np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+
+
 class _Groups:
     """Group bookkeeping in growable numpy arrays, one row per group id, and per group the
     list of its nodes. `ids` maps a group's key (`key(region, unreached)`) to its id."""
@@ -307,9 +314,10 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     # reach (world/reach.py, ~10 ms); the fast majority of runs never pays for it.
     check_at = t0 + UNREACHABLE_CHECK_S
 
-    def _unreachable(blocked):
-        return SearchResult(False, tree, -1, it, len(groups), reason=f"unreachable_goal {blocked}",
-                            seconds=time.perf_counter() - t0, extensions=extensions, table=groups)
+    def _result(node: int = -1, reason: str = "") -> SearchResult:
+        return SearchResult(node >= 0, tree, node, it, len(groups), reason=reason,
+                            seconds=time.perf_counter() - t0, extensions=extensions, table=groups,
+                            rescues=rescues, rescue_seconds=rescue_s)
 
     log_discount = float(np.log(cfg.discount))
     it = 0
@@ -361,7 +369,7 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
             check_at = None
             blocked = unreachable_goals(scene, sdf, robot)
             if blocked:
-                return _unreachable(blocked)
+                return _result(reason=f"unreachable_goal {blocked}")
         lw = groups.log_weight[: len(groups)]
         m = min(len(lw), cfg.groups_per_iter)
         top = np.argpartition(-lw, m - 1)[:m] if m < len(lw) else np.arange(len(lw))
@@ -377,11 +385,9 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         parents = np.empty(B, dtype=np.int64)
         parents[: len(gid)] = [groups.nodes[g][i] for g, i in zip(gid.tolist(), pick.tolist())]
         goal = groups.first_goal[gid]
-        r = cfg.target_noise * np.sqrt(rng.random(len(gid)))
-        a = rng.uniform(0.0, 2.0 * np.pi, len(gid))
         targets = np.empty((B, 2))
         targets[: len(gid)] = (guide.waypoint(groups.region[gid], np.maximum(goal, 0))
-                               + np.stack([r * np.cos(a), r * np.sin(a)], axis=1))
+                               + _in_disc(rng, cfg.target_noise, len(gid)))
         lost = np.flatnonzero(goal < 0)
         if len(lost):
             targets[lost] = rng.uniform(lo, hi, (len(lost), 2))
@@ -390,9 +396,7 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         explore[B - n_r:] = False
         n_exp = int(explore.sum())
         if n_exp:
-            r = cfg.explore_radius * np.sqrt(rng.random(n_exp))
-            a = rng.uniform(0.0, 2.0 * np.pi, n_exp)
-            local = tree.states[parents[explore], :2] + np.stack([r * np.cos(a), r * np.sin(a)], 1)
+            local = tree.states[parents[explore], :2] + _in_disc(rng, cfg.explore_radius, n_exp)
             targets[explore] = np.clip(local, lo, hi)
         signs = None
         if n_r:
@@ -423,17 +427,12 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
                     rescue_now.add(tree, new_ids)
         done = np.flatnonzero((masks == full) & (ids >= 0))
         if len(done):
-            node = int(ids.reshape(-1)[done[0]])
-            return SearchResult(True, tree, node, it, len(groups), seconds=time.perf_counter() - t0,
-                                extensions=extensions, table=groups, rescues=rescues,
-                                rescue_seconds=rescue_s)
+            return _result(node=int(ids.reshape(-1)[done[0]]))
         k = np.arange(K)[None, :]
         file_mask = (ids >= 0) & (((k + 1) % cfg.file_every == 0) | (k == steps[:, None] - 1))
         if file_mask.any():
             groups.file(tree, ids[file_mask])
-    return SearchResult(False, tree, -1, it, len(groups), reason="time_limit",
-                        seconds=time.perf_counter() - t0, extensions=extensions, table=groups,
-                        rescues=rescues, rescue_seconds=rescue_s)
+    return _result(reason="time_limit")
 
 
 class RoadmapGuide:
