@@ -20,10 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mgmm_jax.atomic import write_text_atomic
 from mgmm_jax.errors import SolutionError
 from mgmm_jax.robots.models import Robot, make_robot, rk4
 from mgmm_jax.world.exact import is_valid_exact
-from mgmm_jax.world.scene import Scene, write_json_atomic
+from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import certify, scene_sdf
 
 SOLUTION_FORMAT = "mgmm-solution/1"
@@ -94,7 +95,7 @@ class Solution:
 
     def save(self, path) -> None:
         """Write `mgmm-solution/1` JSON atomically."""
-        write_json_atomic(path, self.to_json())
+        write_text_atomic(path, json.dumps(self.to_json(), separators=(",", ":")) + "\n")
 
 
 def _jsonable(obj):

@@ -9,12 +9,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from mgmm_jax.atomic import write_text_atomic
 from mgmm_jax.errors import SceneError
 
 SCENE_FORMAT = "mgmm-scene/1"
@@ -379,19 +378,8 @@ def load_scene(path) -> Scene:
 
 
 def write_json_atomic(path, data) -> None:
-    """Write JSON through a temporary file in the same folder and rename it into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, separators=(",", ":"))
-            fh.write("\n")
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a saved file is for everyone to read
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write `data` as compact JSON (one trailing newline) atomically (`mgmm_jax.atomic`)."""
+    write_text_atomic(path, json.dumps(data, separators=(",", ":")) + "\n")
 
 
 def save_scene(scene: Scene, path) -> None:
