@@ -21,3 +21,7 @@ class RobotError(MgmmError):
 
 class PlanningError(MgmmError):
     """A problem the planner refuses (for example a start state invalid for the robot)."""
+
+
+class TourError(MgmmError):
+    """Malformed input to a tour solver (cost matrix, start costs, goal set or mask)."""

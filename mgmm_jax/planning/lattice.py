@@ -24,6 +24,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from mgmm_jax.errors import RobotError
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid
@@ -183,7 +184,8 @@ def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
     and Dijkstra ~0.15 s each.
     """
     if robot.n_trailers:
-        raise ValueError("the lattice covers robots without trailers only")
+        raise RobotError(f"the lattice covers robots without trailers only, not the {robot.name} "
+                         f"({robot.n_trailers} trailers)")
     x0, y0, x1, y1 = (float(v) for v in window)
     xs = np.arange(x0, x1 + 1e-9, h)
     ys = np.arange(y0, y1 + 1e-9, h)

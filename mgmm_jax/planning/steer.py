@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mgmm_jax.errors import PlanningError
 from mgmm_jax.robots.models import Robot, circle_centers, rk4
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid, circle_clearance, pair_sum, scene_sdf, self_clearance
@@ -115,7 +116,8 @@ def pad_goals(goals) -> np.ndarray:
     so one compiled kernel serves every goal count of a bucket."""
     goals = np.asarray(goals, dtype=np.float32).reshape(-1, 4)
     if len(goals) > MAX_GOALS:
-        raise ValueError(f"{len(goals)} goals; the steering kernel handles at most {MAX_GOALS}")
+        raise PlanningError(f"goals: {len(goals)} goals; the steering kernel handles at most "
+                            f"{MAX_GOALS}")
     n = 16 if len(goals) <= 16 else MAX_GOALS
     pad = np.tile(np.array([[-1e9, -1e9, 0.0, 0.0]], dtype=np.float32), (n - len(goals), 1))
     return np.concatenate([goals, pad])
@@ -258,7 +260,7 @@ def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps:
     states = np.asarray(states, dtype=np.float32).reshape(-1, robot.dx)
     targets = np.asarray(targets, dtype=np.float32).reshape(-1, 2)
     if len(states) != len(targets):
-        raise ValueError(f"{len(states)} states but {len(targets)} targets")
+        raise PlanningError(f"steer: {len(states)} states but {len(targets)} targets")
     keys = jax.random.split(jax.random.PRNGKey(seed), len(states))
     out = steer_batch(scene_sdf(scene), robot, states, targets, keys, cfg, int(max_steps))
     names = ("states", "controls", "dt", "steps", "reached", "hits")

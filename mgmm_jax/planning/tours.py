@@ -41,6 +41,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from mgmm_jax.errors import TourError
+
 # The exact table is chosen up to here.  Build time grows ~x2.3 per extra goal:
 # ~45 ms at G = 16 is negligible once per problem, ~115 ms / 20 MB at G = 17, and each
 # further goal doubles both.  Past the threshold every query pays a heuristic local
@@ -56,26 +58,26 @@ MAX_TABLE_GOALS = 20
 def _check_goal_dist(goal_dist: np.ndarray) -> np.ndarray:
     d = np.asarray(goal_dist, dtype=np.float64)
     if d.ndim != 2 or d.shape[0] != d.shape[1]:
-        raise ValueError(f"goal_dist must be square [G, G], got shape {d.shape}")
+        raise TourError(f"goal_dist must be square [G, G], got shape {d.shape}")
     off = ~np.eye(d.shape[0], dtype=bool)
     if np.isnan(d[off]).any() or (d[off] == -np.inf).any():
-        raise ValueError("goal_dist must not contain NaN or -inf off the diagonal")
+        raise TourError("goal_dist must not contain NaN or -inf off the diagonal")
     return d
 
 
 def _check_start_costs(start_costs: np.ndarray, num_goals: int) -> np.ndarray:
     c = np.asarray(start_costs, dtype=np.float64)
     if c.shape != (num_goals,):
-        raise ValueError(f"start_costs must have shape ({num_goals},), got {c.shape}")
+        raise TourError(f"start_costs must have shape ({num_goals},), got {c.shape}")
     if np.isnan(c).any() or (c == -np.inf).any():
-        raise ValueError("start_costs must not contain NaN or -inf")
+        raise TourError("start_costs must not contain NaN or -inf")
     return c
 
 
 def _check_mask(mask: int, num_goals: int) -> int:
     mask = int(mask)
     if mask < 0 or mask >> num_goals:
-        raise ValueError(f"mask {mask} has bits outside the {num_goals} goals")
+        raise TourError(f"mask {mask} has bits outside the {num_goals} goals")
     return mask
 
 
@@ -208,12 +210,12 @@ class TourTable:
             The table.
 
         Raises:
-            ValueError: if G > ``MAX_TABLE_GOALS`` or ``goal_dist`` is malformed.
+            TourError: if G > ``MAX_TABLE_GOALS`` or ``goal_dist`` is malformed.
         """
         d = _check_goal_dist(goal_dist)
         g = d.shape[0]
         if g > MAX_TABLE_GOALS:
-            raise ValueError(
+            raise TourError(
                 f"TourTable supports at most {MAX_TABLE_GOALS} goals, got G={g}; "
                 "use make_tour_solver() for a heuristic"
             )
@@ -322,12 +324,12 @@ class TourTable:
         g = self.num_goals
         m = np.asarray(masks, dtype=np.int64)
         if m.ndim != 1:
-            raise ValueError(f"masks must be 1-D [M], got shape {m.shape}")
+            raise TourError(f"masks must be 1-D [M], got shape {m.shape}")
         if (m < 0).any() or (m >> g).any():
-            raise ValueError(f"masks have bits outside the {g} goals")
+            raise TourError(f"masks have bits outside the {g} goals")
         c = np.asarray(start_costs, dtype=np.float64)
         if c.shape not in ((g,), (m.size, g)):
-            raise ValueError(f"start_costs must be [{m.size}, {g}] or [{g}], got {c.shape}")
+            raise TourError(f"start_costs must be [{m.size}, {g}] or [{g}], got {c.shape}")
         if g == 0:
             return np.zeros(m.size)
         out = np.min(c + self.best[m], axis=1)
@@ -551,7 +553,7 @@ def heuristic_tour(
     if n == 0:
         return [], 0.0
     if np.unique(goals_arr).size != n:
-        raise ValueError("goals must be distinct")
+        raise TourError("goals must be distinct")
     c_all = np.asarray(start_costs, dtype=np.float64)
     d_all = np.asarray(goal_dist, dtype=np.float64)
     c = c_all[goals_arr]
@@ -676,7 +678,7 @@ class HeuristicTourSolver:
         """
         m = np.asarray(masks, dtype=np.int64)
         if m.ndim != 1:
-            raise ValueError(f"masks must be 1-D [M], got shape {m.shape}")
+            raise TourError(f"masks must be 1-D [M], got shape {m.shape}")
         c = np.broadcast_to(np.asarray(start_costs, dtype=np.float64), (m.size, self.num_goals))
         return np.array([self.cost(c[k], int(m[k])) for k in range(m.size)], dtype=np.float64)
 
