@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from mgmm_jax.errors import MgmmError, PlanningError
-from mgmm_jax.planning.roadmap import RoadmapConfig, build_roadmap
+from mgmm_jax.planning.extend import stream_rng
+from mgmm_jax.planning.roadmap import RoadmapConfig, RoadmapGuide, build_roadmap
 from mgmm_jax.planning.rrt import RRTConfig, sequential_rrt
-from mgmm_jax.planning.search import RoadmapGuide, SearchConfig, grouped_search
+from mgmm_jax.planning.search import SearchConfig, grouped_search
 from mgmm_jax.planning.solution import Solution, goal_hits, path_length, verify
 from mgmm_jax.planning.steer import MAX_GOALS
 from mgmm_jax.robots.models import Robot, make_robot
@@ -31,7 +32,7 @@ from mgmm_jax.world.sdf import certified_valid, scene_sdf
 def _roadmap_guide(scene, sdf, robot, seed, stats):
     """The seeded roadmap and its guide (waypoints, goal distances), timed into `stats`."""
     t = time.perf_counter()
-    rm = build_roadmap(scene, sdf, robot, np.random.default_rng(seed), RoadmapConfig())
+    rm = build_roadmap(scene, sdf, robot, stream_rng(seed, "roadmap"), RoadmapConfig())
     stats["time_roadmap"] = time.perf_counter() - t
     stats["roadmap_edges"] = len(rm.edges)
     t = time.perf_counter()

@@ -170,3 +170,66 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
     dist_g, pred = dijkstra(graph, directed=False, indices=goal_vertex, return_predecessors=True)
     return Roadmap(xy=xy, edges=pairs, goal_vertex=goal_vertex, start_vertex=start_vertex,
                    dist=dist_g, pred=pred, kd=kd)
+
+
+class RoadmapGuide:
+    """The DROMOS guide over a `Roadmap` (regions = roadmap vertices).
+
+    The waypoint of a (region, goal) pair is the first vertex on the region's shortest
+    path to the goal that lies at least `lookahead` metres of path ahead (or the goal),
+    precomputed for every vertex and goal at once by pointer doubling over Dijkstra's
+    predecessor trees.
+    """
+
+    def __init__(self, roadmap, lookahead: float = 5.0):
+        self.rm = roadmap
+        self.lookahead = lookahead
+        dist = roadmap.dist
+        if not np.all(np.isfinite(dist)):
+            # Where the roadmap is disconnected, straight-line distance times 2 stands in, so
+            # a tour still exists and the tree may yet find the way the roadmap missed.
+            eu = np.linalg.norm(roadmap.xy[None, :, :] - roadmap.xy[roadmap.goal_vertex][:, None, :],
+                                axis=-1)
+            self._dist = np.where(np.isfinite(dist), dist, 2.0 * eu + 1e3)
+        else:
+            self._dist = dist
+        self._wp = self._waypoints(roadmap, lookahead)
+
+    @staticmethod
+    def _waypoints(rm, lookahead: float) -> np.ndarray:
+        """i64[G,V]: the waypoint vertex of every (goal, vertex)."""
+        n_goals, n = rm.dist.shape
+        verts = np.arange(n)
+        out = np.empty((n_goals, n), dtype=np.int64)
+        for g in range(n_goals):
+            d = rm.dist[g]
+            up = np.where(rm.pred[g] >= 0, rm.pred[g], verts)  # the root points to itself
+            jumps = [up]
+            while True:  # pointer doubling until every chain has reached its root
+                nxt = jumps[-1][jumps[-1]]
+                if np.array_equal(nxt, jumps[-1]):
+                    break
+                jumps.append(nxt)
+            # Climb to the last vertex less than `lookahead` ahead, then take one step more.
+            u = verts.copy()
+            with np.errstate(invalid="ignore"):  # inf - inf where disconnected: fixed below
+                for jump in reversed(jumps):
+                    cand = jump[u]
+                    closer = (d - d[cand]) < lookahead
+                    u = np.where(closer, cand, u)
+            wp = up[u]
+            # Disconnected vertices head straight for the goal.
+            out[g] = np.where(np.isfinite(d), wp, rm.goal_vertex[g])
+        return out
+
+    def region(self, xy):
+        return self.rm.region(xy)
+
+    def start_costs(self, region) -> np.ndarray:
+        return self._dist[:, region].T
+
+    def goal_distances(self) -> np.ndarray:
+        return self._dist[:, self.rm.goal_vertex].T.copy()
+
+    def waypoint(self, region, goal) -> np.ndarray:
+        return self.rm.xy[self._wp[goal, region]]

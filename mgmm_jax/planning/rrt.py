@@ -18,7 +18,7 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mgmm_jax.planning.search import UNREACHABLE_CHECK_S, SearchSetup, extend_tree
+from mgmm_jax.planning.extend import UNREACHABLE_CHECK_S, SearchSetup, extend_tree
 from mgmm_jax.planning.steer import SteerConfig
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
@@ -107,7 +107,7 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
     goal, f[G,G] goal to goal), by default straight-line distances.
     """
     t0 = time.perf_counter()
-    setup = SearchSetup.start(scene, robot, start_state, seed)
+    setup = SearchSetup.start(scene, robot, start_state, seed, stream="rrt")
     rng, key, robot_dev, goals32, full, tree = (
         setup.rng, setup.key, setup.robot, setup.goals, setup.full, setup.tree)
     start_state = tree.states[0]

@@ -25,13 +25,12 @@ import dataclasses
 import time
 from typing import Protocol
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
+from mgmm_jax.planning.extend import UNREACHABLE_CHECK_S, SearchSetup, extend_tree
 from mgmm_jax.planning.lattice import Lattice, build_lattice
-from mgmm_jax.planning.solution import goal_mask
-from mgmm_jax.planning.steer import SteerConfig, pad_goals, steer_iteration
+from mgmm_jax.planning.roadmap import RoadmapGuide  # re-exported: it lives by the roadmap
+from mgmm_jax.planning.steer import SteerConfig
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
@@ -39,7 +38,6 @@ from mgmm_jax.world.reach import unreachable_goals
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid
 
-UNREACHABLE_CHECK_S = 1.0
 _LOG_1E10 = float(np.log(1e10))
 _LOG2 = float(np.log(2.0))
 
@@ -246,51 +244,6 @@ class _Rescue:
         return parents, targets, sign.astype(np.float32)
 
 
-@dataclasses.dataclass
-class SearchSetup:
-    """What both tree searches start from: seeded generators, device-side robot and padded
-    goals, the goal bitmask of everything and the tree rooted at the start."""
-
-    rng: np.random.Generator
-    key: jax.Array
-    robot: Robot  # device leaves
-    goals: jax.Array  # f32[G', 4] padded (`pad_goals`)
-    full: int
-    tree: MotionTree
-
-    @classmethod
-    def start(cls, scene: Scene, robot: Robot, start_state, seed: int) -> SearchSetup:
-        start_state = np.asarray(start_state, dtype=np.float32)
-        tree = MotionTree(start_state, goal_mask(scene, start_state), capacity=8192)
-        return cls(np.random.default_rng(seed), jax.random.PRNGKey(seed), robot.to_device(),
-                   jnp.asarray(pad_goals(scene.goals)), (1 << scene.n_goals) - 1, tree)
-
-
-def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, key,
-                index: int, steer_cfg: SteerConfig, max_steps: int, goals, signs=None):
-    """One batched extension: steer from `parents` toward `targets` and append the accepted
-    steps to the tree with their path-cumulative goal masks.
-
-    Args:
-        parents: i64[B] tree nodes; targets: f[B,2]; key: the search's PRNG key and index
-        the iteration (the extensions' keys are split from `fold_in(key, index)`);
-        goals: f32[G',4] padded goal squares (`pad_goals`); signs: optional f[B] driving
-        direction per extension (+1 / -1; 0 or None: drawn by the kernel).
-
-    Returns:
-        (ids i64[B,K] new node per step or -1, masks i64[B,K] goals reached, steps i32[B]).
-    """
-    # Always an array, never None: one compiled kernel whether or not a rescue steers.
-    signs = np.zeros(len(parents), np.float32) if signs is None else np.asarray(signs, np.float32)
-    out = steer_iteration(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), key,
-                          np.uint32(index), steer_cfg, max_steps, goals, signs)
-    states, controls, dts, steps, _, hits = out
-    states, controls, dts, steps, hits = jax.device_get((states, controls, dts, steps, hits))
-    masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
-    ids = tree.add_chains(parents, states, controls, dts, steps, masks)
-    return ids, masks, steps
-
-
 def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start_state,
                    seed: int, time_limit: float, cfg: SearchConfig = SearchConfig(),
                    deadline: float | None = None) -> SearchResult:
@@ -434,65 +387,5 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
             groups.file(tree, ids[file_mask])
     return _result(reason="time_limit")
 
-
-class RoadmapGuide:
-    """The DROMOS guide over a `Roadmap` (regions = roadmap vertices).
-
-    The waypoint of a (region, goal) pair is the first vertex on the region's shortest
-    path to the goal that lies at least `lookahead` metres of path ahead (or the goal),
-    precomputed for every vertex and goal at once by pointer doubling over Dijkstra's
-    predecessor trees.
-    """
-
-    def __init__(self, roadmap, lookahead: float = 5.0):
-        self.rm = roadmap
-        self.lookahead = lookahead
-        dist = roadmap.dist
-        if not np.all(np.isfinite(dist)):
-            # Where the roadmap is disconnected, straight-line distance times 2 stands in, so
-            # a tour still exists and the tree may yet find the way the roadmap missed.
-            eu = np.linalg.norm(roadmap.xy[None, :, :] - roadmap.xy[roadmap.goal_vertex][:, None, :],
-                                axis=-1)
-            self._dist = np.where(np.isfinite(dist), dist, 2.0 * eu + 1e3)
-        else:
-            self._dist = dist
-        self._wp = self._waypoints(roadmap, lookahead)
-
-    @staticmethod
-    def _waypoints(rm, lookahead: float) -> np.ndarray:
-        """i64[G,V]: the waypoint vertex of every (goal, vertex)."""
-        n_goals, n = rm.dist.shape
-        verts = np.arange(n)
-        out = np.empty((n_goals, n), dtype=np.int64)
-        for g in range(n_goals):
-            d = rm.dist[g]
-            up = np.where(rm.pred[g] >= 0, rm.pred[g], verts)  # the root points to itself
-            jumps = [up]
-            while True:  # pointer doubling until every chain has reached its root
-                nxt = jumps[-1][jumps[-1]]
-                if np.array_equal(nxt, jumps[-1]):
-                    break
-                jumps.append(nxt)
-            # Climb to the last vertex less than `lookahead` ahead, then take one step more.
-            u = verts.copy()
-            with np.errstate(invalid="ignore"):  # inf - inf where disconnected: fixed below
-                for jump in reversed(jumps):
-                    cand = jump[u]
-                    closer = (d - d[cand]) < lookahead
-                    u = np.where(closer, cand, u)
-            wp = up[u]
-            # Disconnected vertices head straight for the goal.
-            out[g] = np.where(np.isfinite(d), wp, rm.goal_vertex[g])
-        return out
-
-    def region(self, xy):
-        return self.rm.region(xy)
-
-    def start_costs(self, region) -> np.ndarray:
-        return self._dist[:, region].T
-
-    def goal_distances(self) -> np.ndarray:
-        return self._dist[:, self.rm.goal_vertex].T.copy()
-
-    def waypoint(self, region, goal) -> np.ndarray:
-        return self.rm.xy[self._wp[goal, region]]
+__all__ = ["Guide", "RoadmapGuide", "SearchConfig", "SearchResult", "SearchSetup", "extend_tree",
+           "grouped_search"]
