@@ -19,7 +19,7 @@ EXAMPLES = Path(__file__).resolve().parent / "data" / "examples"
 
 
 def pin_to_one_core() -> None:
-    """Pin this process to one core before jax starts its thread pool (performance.md:
+    """Pin this process to one core before jax starts its thread pool (docs/performance.md:
     XLA's intra-op threads slow the small per-iteration calls on a 2-core machine)."""
     try:
         cores = sorted(os.sched_getaffinity(0))

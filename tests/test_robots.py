@@ -10,7 +10,7 @@ from mgmm_jax.robots import body_corners, circle_centers, models, rk4
 
 
 def ref_derivative(name, s, u):
-    """Straight from formats.md, scalar math, float64."""
+    """Straight from docs/formats.md, scalar math, float64."""
     L = 1.6 if name == "car" else 0.66
     x, y, th, psi, v = s[:5]
     out = [v * math.cos(th) * math.cos(psi), v * math.sin(th) * math.cos(psi),

@@ -1,4 +1,4 @@
-"""Scenes: io, every rejection of formats.md, the published importer, SDF values,
+"""Scenes: io, every rejection of docs/formats.md, the published importer, SDF values,
 conservativeness of the fast check against exact geometry."""
 
 import json

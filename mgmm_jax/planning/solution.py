@@ -1,7 +1,7 @@
 """Solutions in the `mgmm-solution/1` form (docs/formats.md), and their verification.
 
 `verify` is the referee every planner runs on its result before returning it. It checks,
-as formats.md says: the first state equals the scene's start; controls and durations are in
+as docs/formats.md says: the first state equals the scene's start; controls and durations are in
 bounds; each state equals the RK4 integration of the previous one (within 1e-2 in every
 coordinate); every state, and 20 integration sub-steps of every step, are valid; each goal
 is reached at its `goal_reached_at` index; and the length is the sum of the position steps.
@@ -190,7 +190,7 @@ def substates(robot: Robot, states, controls, dt, n: int = SUBSTEPS) -> np.ndarr
 
 def verify(scene: Scene, solution: Solution, robot: Robot | None = None,
            exact_only: bool = False) -> VerifyResult:
-    """Check a solved solution against `scene` as formats.md says (see the module doc)."""
+    """Check a solved solution against `scene` as docs/formats.md says (see the module doc)."""
     t0 = time.perf_counter()
 
     def fail(msg, n=0):

@@ -36,7 +36,7 @@ class SteerConfig:
     """Settings of the steering kernel (static: a change recompiles by design).
 
     Attributes:
-        dt: duration of one control step (s), <= 0.2 per formats.md.
+        dt: duration of one control step (s), <= 0.2 per docs/formats.md.
         n_sub: RK4 sub-steps per control step.
         arrive: the extension stops once the reference point is this close to the target (m).
         slow_radius: the desired speed falls linearly within this distance of the target (m).

@@ -214,7 +214,7 @@ def rk4(robot: Robot, s, u, dt, n_sub: int = 1, xp=jnp, trig0=None):
         trig0: optional (cos, sin) of s's heading, reused by the first stage.
 
     Returns:
-        f[..., dx] the state after dt. No clamping (formats.md).
+        f[..., dx] the state after dt. No clamping (docs/formats.md).
     """
     h = (dt / n_sub)[..., None]
     for i in range(n_sub):

@@ -85,7 +85,7 @@ def exact_world(scene: Scene) -> ExactWorld:
 
 
 def is_valid_exact(scene: Scene, robot: Robot, states, known_free=None) -> np.ndarray:
-    """Exact validity (formats.md): speed and steering bounds, bodies inside the bounds,
+    """Exact validity (docs/formats.md): speed and steering bounds, bodies inside the bounds,
     no body touching an obstacle, no overlap of snake bodies |i - j| >= 2.
 
     Args:

@@ -85,7 +85,7 @@ RING_CENTER = np.array([25.0, 25.0])
 # published files (0.1 m raster): ~1.0 m for random, ~0.7 m for the others.
 CLEARANCE = {"random": 1.0, "curve": 0.7, "maze": 0.7, "storage": 0.7}
 CAR_HALF_WIDTH = 0.45
-CAR_RECT = (-0.4, 1.6, -0.45, 0.45)  # car body in its own frame (formats.md)
+CAR_RECT = (-0.4, 1.6, -0.45, 0.45)  # car body in its own frame (docs/formats.md)
 REACH_DILATION = CAR_HALF_WIDTH + CELL * math.sqrt(0.5)  # + half a pixel diagonal
 MAX_ATTEMPTS = 25
 PLACE_TRIES = 30  # positions per size

@@ -1,6 +1,6 @@
 """The scene model and its `mgmm-scene/1` JSON form (see docs/formats.md).
 
-A `Scene` is plain host data (numpy, float64). Loading validates everything formats.md
+A `Scene` is plain host data (numpy, float64). Loading validates everything docs/formats.md
 lists and raises `SceneError` naming the file, the field and the bad value.
 """
 
@@ -363,7 +363,7 @@ def load_scene(path) -> Scene:
     """Read and validate an `mgmm-scene/1` file.
 
     Raises:
-        SceneError: unreadable file, invalid JSON or any rejection of formats.md.
+        SceneError: unreadable file, invalid JSON or any rejection of docs/formats.md.
     """
     path = Path(path)
     try:
