@@ -33,6 +33,7 @@ SUBSTEPS = 20  # sub-steps per control step at which validity is checked
 STATE_TOL = 1e-2  # per coordinate, integration vs recorded state
 START_TOL = 1e-3
 BOUND_TOL = 1e-6
+VERIFY_CHUNK = 1024  # exact checks between two looks at verify's deadline
 
 
 @dataclasses.dataclass
@@ -189,8 +190,13 @@ def substates(robot: Robot, states, controls, dt, n: int = SUBSTEPS) -> np.ndarr
 
 
 def verify(scene: Scene, solution: Solution, robot: Robot | None = None,
-           exact_only: bool = False) -> VerifyResult:
-    """Check a solved solution against `scene` as docs/formats.md says (see the module doc)."""
+           exact_only: bool = False, deadline: float | None = None) -> VerifyResult:
+    """Check a solved solution against `scene` as docs/formats.md says (see the module doc).
+
+    With `deadline` (a `time.perf_counter()` time), a check that runs out of time returns a
+    not-ok result with reason "time_limit" (it looks between stages and between chunks of
+    VERIFY_CHUNK exact checks): the solution is then not known to be valid.
+    """
     t0 = time.perf_counter()
 
     def fail(msg, n=0):
@@ -229,6 +235,8 @@ def verify(scene: Scene, solution: Solution, robot: Robot | None = None,
         check = np.concatenate([st[:1], sub.transpose(1, 0, 2).reshape(-1, robot.dx)])
     else:
         check = st[:1]
+    if deadline is not None and time.perf_counter() >= deadline:
+        return fail("time_limit")
     # The grid certifies most states; pymunk decides the rest exactly.
     if exact_only:
         todo = np.arange(len(check))
@@ -239,7 +247,15 @@ def verify(scene: Scene, solution: Solution, robot: Robot | None = None,
         body_free = body_free[todo]
     if len(todo):
         # Bodies the grid proves clear skip pymunk; the rest is decided exactly.
-        exact = is_valid_exact(scene, robot, check[todo], known_free=body_free)
+        step = VERIFY_CHUNK if deadline is not None else len(todo)
+        parts = []
+        for a in range(0, len(todo), step):
+            if deadline is not None and time.perf_counter() >= deadline:
+                return fail("time_limit", len(todo))
+            parts.append(is_valid_exact(scene, robot, check[todo[a:a + step]],
+                                        known_free=None if body_free is None
+                                        else body_free[a:a + step]))
+        exact = np.concatenate(parts)
         if not exact.all():
             k = todo[np.flatnonzero(~exact)[0]]
             step, j = (0, 0) if k == 0 else divmod(k - 1, SUBSTEPS)
