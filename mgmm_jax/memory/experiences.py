@@ -1,0 +1,626 @@
+"""Experiences: for every training environment of a cell and every ordered pair (a, b) of
+its points, a collision-free, dynamically feasible trajectory from a to b, its length, and
+the roadmap's shortest a -> b distance as the yardstick.
+
+One environment is made in batches, not one search at a time:
+
+1. one SDF grid and ONE roadmap whose goals are all P points (`build_roadmap` on a scene
+   that starts at point 0 and has every point as a goal): Dijkstra gives every point's
+   shortest-path tree, so every pair's reference path and distance at once;
+2. a batched *rollout*: every pair's car starts at rest at a, heading toward its path, and
+   follows its own roadmap shortest path to b. Every iteration is ONE steering-kernel call
+   (`steer_iteration`) for all K = P(P-1) pairs still driving, each toward the point
+   `lookahead` metres ahead of its progress along its path (progress moves forward only and
+   at most `window` metres per iteration, so a car never skips to a later part of a path
+   that folds back near it). A pair is done when its car enters b's goal square; a pair
+   that makes no progress for `stall_iters` iterations, or runs out of iterations, stops;
+3. every trajectory is checked like the referee (`verify`): controls and durations in
+   bounds, each state the RK4 integration of the one before (float64), every state and 20
+   sub-steps of every step valid (SDF certificate, pymunk for the rest), the end in b's
+   goal square; all pairs in one batched check;
+4. the pairs the rollout did not bring home fall back to the real grouped search of DROMOS
+   (`grouped_search` on a one-goal scene start=a, goal=b, guided by the shared roadmap
+   restricted to goal b), checked the same way; pairs that still fail are kept as
+   `ok=False`.
+
+No long detours: a rollout path follows the roadmap's shortest path by construction, and the
+measured ratio length / reference is in experiments/experience_quality.py.
+
+b -> a is planned, not reused reversed: the time-reversed a -> b trajectory (v -> -v,
+steering rate -> -rate) is dynamically feasible, but it starts where a -> b ended, inside
+b's square with the car moving, not at rest at point b; and the rollout of all K pairs is
+one kernel call per iteration anyway, so the reversal would save little.
+
+Environments come from a folder of `mgmm-scene/1` files (the published instances converted
+with `python -m mgmm_jax.convert`) or, without one, from `make_family(family).sample(grid,
+seed)` with the seeds of `scene_seeds`. Each environment is one shard written atomically;
+`make_experiences` skips shards that exist and load, and remakes corrupt ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import re
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from mgmm_jax.errors import MgmmError
+from mgmm_jax.memory.dataset import EnvExperiences, cell_pairs, cell_points, parse_cell, shard_path
+from mgmm_jax.planning.roadmap import Roadmap, RoadmapConfig, build_roadmap
+from mgmm_jax.planning.search import SearchConfig, grouped_search
+from mgmm_jax.planning.solution import MAX_DT, SUBSTEPS, STATE_TOL, path_length, substates
+from mgmm_jax.planning.steer import (SWEEP_FACTOR, SWEEP_SLACK, SteerConfig, pad_goals,
+                                     steer_iteration)
+from mgmm_jax.robots.models import Robot, make_robot
+from mgmm_jax.world.exact import is_valid_exact
+from mgmm_jax.world.scene import Scene, load_scene
+from mgmm_jax.world.sdf import (SdfGrid, certified_valid, certify, pad_pow2, scene_sdf,
+                                sdf_lookup)
+
+try:  # H1's refactor moves the guide next to the roadmap; either home works.
+    from mgmm_jax.planning.roadmap import RoadmapGuide
+except ImportError:  # pragma: no cover
+    from mgmm_jax.planning.search import RoadmapGuide
+
+METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH = 0, 1, 2
+METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search"}
+POINT_TOL = 1e-3  # metres: a scene's start/goal centre "is" a cell point within this
+GOAL_HALF = 1.0  # half side of a point's goal square when a scene gives none
+BOUND_TOL = 1e-6
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperienceConfig:
+    """Settings of one environment's experiences (frozen: the steering kernel's part is
+    static).
+
+    Attributes:
+        roadmap: the shared all-points roadmap.
+        lookahead: metres along the pair's path ahead of its progress to steer toward.
+        spacing: metres between the resampled points of a pair's reference path.
+        window: the farthest (m) progress may move forward in one iteration.
+        steps: control steps per rollout iteration (one kernel call).
+        max_iters: rollout iterations at most (x steps x dt = seconds of driving).
+        stall_iters: a pair whose progress has not grown for this many iterations (or
+            that made no step at all) is stuck: it is rewound `rewind` control steps, backs
+            up toward the path point `back` m behind its progress for one iteration and
+            goes on with targets perturbed within `retry_noise` m; after `retries` of
+            these it is left to the fallback search.
+        steer: the rollout's steering kernel (no random reversing; slow near obstacles;
+            `arrive` below the goal square's half side, so a car aimed at b's centre
+            always enters the square before it stops).
+        margin: tracking margin (m) of `drivable_clearance`.
+        search: the fallback grouped search; search_time (s) per pair.
+    """
+
+    roadmap: RoadmapConfig = RoadmapConfig()
+    lookahead: float = 3.0
+    spacing: float = 0.25
+    window: float = 4.0
+    steps: int = 10
+    max_iters: int = 120
+    stall_iters: int = 6
+    retries: int = 4
+    rewind: int = 15
+    back: float = 2.0
+    retry_noise: float = 1.0
+    margin: float = 0.02
+    steer: SteerConfig = SteerConfig(arrive=0.5, slow_clearance=0.2, jitter=0.05, reverse=0.0)
+    search: SearchConfig = SearchConfig()
+    search_time: float = 3.0
+
+
+# --------------------------------------------------------------------------- environments
+
+
+def scene_seeds(seed: int, n_envs: int) -> np.ndarray:
+    """i64[n]: the `make_family(...).sample` seed of each generated environment (recorded
+    in the scene's name, e.g. `maze-9-gen-00017`)."""
+    return int(seed) * 100_000 + np.arange(n_envs, dtype=np.int64)
+
+
+_INDEX = re.compile(r"-(\d+)$")
+
+
+def _instance_number(scene: Scene, path: Path) -> int:
+    m = _INDEX.search(scene.name) or _INDEX.search(path.stem)
+    return int(m.group(1)) if m else -1
+
+
+def check_points(scene: Scene, cell: str, points: np.ndarray | None = None) -> None:
+    """MgmmError naming the scene, the cell and the first start/goal centre that is not one
+    of the cell's points (or the first point no scene position covers)."""
+    points = cell_points(cell) if points is None else points
+    pos = np.concatenate([np.asarray(scene.start, np.float64)[None, :2], scene.goals[:, :2]])
+    for k, p in enumerate(pos):
+        d = np.linalg.norm(points - p, axis=1)
+        if d.min() > POINT_TOL:
+            what = "start" if k == 0 else f"goal {k - 1}"
+            raise MgmmError(f"scene {scene.name!r}: {what} {p.tolist()} is not a point of cell "
+                            f"{cell} ({len(points)} points)")
+    for i, q in enumerate(points):
+        if np.linalg.norm(pos - q, axis=1).min() > POINT_TOL:
+            raise MgmmError(f"scene {scene.name!r}: cell {cell} point {i} {q.tolist()} is "
+                            "neither its start nor a goal")
+
+
+def folder_scenes(folder, cell: str, n_envs: int) -> list[Scene]:
+    """The first `n_envs` scenes of `cell` in a folder of `mgmm-scene/1` files (searched
+    recursively: the converter writes `OUT/<cell>/<cell>-<NNN>.json`), sorted by instance
+    number. A scene of the cell (by name or family) whose points are not the cell's raises
+    MgmmError naming it."""
+    family, grid = parse_cell(cell)
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise MgmmError(f"scenes folder {folder}: not a directory")
+    found = []
+    for path in sorted(folder.rglob("*.json")):
+        if not (path.stem.startswith(f"{cell}-") or path.parent.name == cell):
+            continue
+        scene = load_scene(path)
+        if scene.family not in (None, family) or scene.n_goals + 1 != grid * grid:
+            continue
+        check_points(scene, cell)
+        found.append((_instance_number(scene, path), path.name, scene))
+    if not found:
+        raise MgmmError(f"scenes folder {folder}: no scene of cell {cell} (files named "
+                        f"{cell}-NNN.json, e.g. from python -m mgmm_jax.convert)")
+    found.sort(key=lambda t: (t[0], t[1]))
+    return [s for _, _, s in found[:n_envs]]
+
+
+def generated_scenes(cell: str, n_envs: int, seed: int = 0) -> list[Scene]:
+    """`make_family(family).sample(grid, s)` for s in `scene_seeds(seed, n_envs)`."""
+    from mgmm_jax.world.families import make_family
+
+    family, grid = parse_cell(cell)
+    fam = make_family(family)
+    return [fam.sample(grid, int(s)) for s in scene_seeds(seed, n_envs)]
+
+
+# --------------------------------------------------------------------------- one environment
+
+
+def _with(scene: Scene, name: str, start, goals) -> Scene:
+    return Scene(name=name, bounds=scene.bounds, obstacles=scene.obstacles,
+                 goals=np.asarray(goals, np.float64).reshape(-1, 4),
+                 start=np.asarray(start, np.float64), family=scene.family)
+
+
+def _goal_squares(scene: Scene, points: np.ndarray) -> np.ndarray:
+    """f64[P,4]: one goal square per point, of the scene's goal size."""
+    half = scene.goals[:, 2:].max(axis=0) if scene.n_goals else np.array([GOAL_HALF, GOAL_HALF])
+    return np.concatenate([points, np.broadcast_to(half, points.shape)], axis=1)
+
+
+def _resample(xy: np.ndarray, spacing: float) -> np.ndarray:
+    """f64[n,2]: points every `spacing` metres along the polyline xy (ends included)."""
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return xy[:1].copy()
+    t = np.linspace(0.0, s[-1], max(int(np.ceil(s[-1] / spacing)) + 1, 2))
+    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1)
+
+
+def _bucket(n: int) -> int:
+    """Padded batch of n pairs: a power of two >= 16 (few kernel shapes)."""
+    return max(16, 1 << max(n - 1, 0).bit_length())
+
+
+def _start_states(sdf: SdfGrid, scene: Scene, robot: Robot, xy: np.ndarray,
+                  toward: np.ndarray, n_headings: int = 16) -> np.ndarray:
+    """f64[M,dx] a valid state at rest at each xy, heading toward `toward` or the nearest
+    valid heading to it (tried at `n_headings` offsets; NaN rows where none is valid)."""
+    m = len(xy)
+    d = toward - xy
+    base = np.arctan2(d[:, 1], d[:, 0])
+    # Offsets 0, +h, -h, +2h, ...: the first valid one is the nearest to the wanted heading.
+    k = np.arange(n_headings)
+    off = np.where(k % 2, (k + 1) // 2, -(k // 2)) * (2 * np.pi / n_headings)
+    th = (base[:, None] + off[None, :] + np.pi) % (2 * np.pi) - np.pi
+    s = np.zeros((m, n_headings, robot.dx))
+    s[..., :2] = xy[:, None, :]
+    s[..., 2] = th
+    s[..., 5:] = th[..., None]
+    flat = s.reshape(-1, robot.dx)
+    ok = certified_valid(sdf, robot, flat).reshape(m, n_headings)
+    need = np.flatnonzero(~ok.any(axis=1))
+    if len(need):  # the grid is conservative: ask pymunk where it certified none
+        ok[need] = is_valid_exact(scene, robot, s[need].reshape(-1, robot.dx)).reshape(
+            len(need), n_headings)
+    out = np.full((m, robot.dx), np.nan)
+    have = ok.any(axis=1)
+    out[have] = s[have, ok[have].argmax(axis=1)]
+    return out
+
+
+def drivable_clearance(robot: Robot, sdf: SdfGrid, cfg: ExperienceConfig) -> float:
+    """Centre-line clearance (m) a path needs for the car to drive along it under the
+    steering kernel's certificate: the footprint circles' lateral reach plus their radius,
+    the grid error, the swept-motion bound at the slowed speed near obstacles, and a
+    tracking margin. (The roadmap's edges clear only a disc of the half-width, 0.45 m for
+    the car: the car's circle cover needs ~0.6 m.)"""
+    offsets = np.asarray(robot.circle_offsets, np.float64)
+    lateral = float(np.abs(offsets[:, 1]).max()) + float(robot.circle_radius)
+    chord = cfg.steer.min_speed_frac * float(robot.v_max) * cfg.steer.dt
+    sweep = SWEEP_FACTOR * chord + SWEEP_SLACK
+    return lateral + float(sdf.error) + sweep + cfg.margin
+
+
+@functools.partial(jax.jit, static_argnames=("n_points",))
+def _edge_min_clearance(sdf: SdfGrid, a, b, n_points: int):
+    """f32[E]: least interpolated SDF value at n_points fractions 0..1 along each a->b."""
+    t = jnp.linspace(0.0, 1.0, n_points)
+    pts = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
+    return jnp.min(sdf_lookup(sdf, pts), axis=1)
+
+
+def drivable_roadmap(rm: Roadmap, sdf: SdfGrid, robot: Robot, cfg: ExperienceConfig) -> Roadmap:
+    """The roadmap without the edges too narrow for the car (`drivable_clearance`), with
+    its shortest-path trees recomputed (same vertices and goals)."""
+    need = drivable_clearance(robot, sdf, cfg)
+    edges = rm.edges
+    keep = np.zeros(len(edges), bool)
+    if len(edges):
+        a, b = rm.xy[edges[:, 0]], rm.xy[edges[:, 1]]
+        n_points = int(np.ceil(cfg.roadmap.max_edge / 0.1)) + 1
+        clr = _edge_min_clearance(sdf, pad_pow2(a, 1024).astype(np.float32),
+                                  pad_pow2(b, 1024).astype(np.float32), n_points)
+        keep = np.asarray(clr)[: len(edges)] >= need
+    edges = edges[keep]
+    w = np.linalg.norm(rm.xy[edges[:, 0]] - rm.xy[edges[:, 1]], axis=1)
+    n = len(rm.xy)
+    graph = csr_matrix((np.concatenate([w, w]), (np.concatenate([edges[:, 0], edges[:, 1]]),
+                                                 np.concatenate([edges[:, 1], edges[:, 0]]))),
+                       shape=(n, n))
+    dist, pred = dijkstra(graph, directed=False, indices=rm.goal_vertex, return_predecessors=True)
+    return Roadmap(xy=rm.xy, edges=edges, goal_vertex=rm.goal_vertex,
+                   start_vertex=rm.start_vertex, dist=dist, pred=pred, kd=rm.kd)
+
+
+def _pair_polylines(rm: Roadmap, pairs: np.ndarray):
+    """Per pair: the reference distance and the roadmap path's xy (None if disconnected)."""
+    ref = rm.dist[pairs[:, 1], rm.goal_vertex[pairs[:, 0]]]
+    lines = []
+    for (a, b), r in zip(pairs.tolist(), ref.tolist()):
+        lines.append(rm.xy[rm.path(int(rm.goal_vertex[a]), b)] if np.isfinite(r) else None)
+    return ref, lines
+
+
+def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_index: np.ndarray,
+            squares: np.ndarray, key, cfg: ExperienceConfig = ExperienceConfig(),
+            rng: np.random.Generator | None = None):
+    """Drive every pair's car along its path in one kernel call per iteration.
+
+    A car that stops short (the path is narrower for its swept body than the roadmap's disc
+    check saw, or it came in too fast) is rewound `rewind` steps, backs up toward the path
+    `back` metres behind its progress for one iteration, and goes on toward a target
+    perturbed within `retry_noise` m; after `retries` of these it gives up.
+
+    Args:
+        starts: f64[M,dx] start states (valid, at rest).
+        lines: M polylines f64[n_m,2] (the reference paths, from a to b).
+        goal_index: i64[M] the goal square each car must enter (row of `squares`).
+        squares: f64[P,4] goal squares (P <= 16).
+        key: PRNG key (the kernel's jitter); rng: the host's draws (retry targets).
+
+    Returns:
+        (arrived bool[M], list of M (states f64[T+1,dx], controls f64[T,2], dt f64[T])),
+        each trajectory cut at its first state inside its goal square when arrived.
+    """
+    rng = np.random.default_rng(0) if rng is None else rng
+    m = len(starts)
+    pts = [_resample(np.asarray(ln, np.float64), cfg.spacing) for ln in lines]
+    n_pts = np.array([len(p) for p in pts])
+    padded = np.stack([np.concatenate([p, np.repeat(p[-1:], n_pts.max() - len(p), 0)])
+                       for p in pts])  # [M, N, 2]
+    ahead = int(round(cfg.lookahead / cfg.spacing))
+    win = int(round(cfg.window / cfg.spacing))
+    back = int(round(cfg.back / cfg.spacing))
+    goals = jnp.asarray(pad_goals(squares))
+    robot_dev = robot.to_device()
+    state = np.asarray(starts, np.float64).copy()
+    progress = np.zeros(m, np.int64)
+    best = np.zeros(m, np.int64)
+    since = np.zeros(m, np.int64)
+    retries = np.zeros(m, np.int64)
+    backing = np.zeros(m, bool)  # the next iteration backs up
+    noisy = np.zeros(m, bool)  # targets perturbed (after a retry)
+    active = np.ones(m, bool)
+    arrived = np.zeros(m, bool)
+    # Per car: its steps so far (states after each step, controls, durations).
+    traj_s = [np.zeros((0, robot.dx), np.float32) for _ in range(m)]
+    traj_u = [np.zeros((0, 2), np.float32) for _ in range(m)]
+    traj_dt = [np.zeros(0, np.float32) for _ in range(m)]
+    bit = np.int64(1) << goal_index.astype(np.int64)
+    for it in range(cfg.max_iters):
+        idx = np.flatnonzero(active)
+        if not len(idx):
+            break
+        # Progress: the nearest resampled path point within the forward window.
+        cand = np.minimum(progress[idx, None] + np.arange(win + 1)[None, :], n_pts[idx, None] - 1)
+        d = np.linalg.norm(padded[idx[:, None], cand] - state[idx, None, :2], axis=-1)
+        progress[idx] = cand[np.arange(len(idx)), d.argmin(axis=1)]
+        back_now = backing[idx]
+        at = np.where(back_now, np.maximum(progress[idx] - back, 0),
+                      np.minimum(progress[idx] + ahead, n_pts[idx] - 1))
+        tgt = padded[idx, at]
+        shake = noisy[idx] & ~back_now & (at < n_pts[idx] - 1)
+        if shake.any():
+            r = cfg.retry_noise * np.sqrt(rng.random(int(shake.sum())))
+            a = rng.uniform(0.0, 2.0 * np.pi, len(r))
+            tgt[shake] += np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+        b = _bucket(len(idx))
+        st = np.zeros((b, robot.dx), np.float32)
+        tg = np.zeros((b, 2), np.float32)
+        sg = np.ones(b, np.float32)
+        st[: len(idx)], tg[: len(idx)] = state[idx], tgt
+        sg[: len(idx)] = np.where(back_now, -1.0, 1.0)
+        st[len(idx):], tg[len(idx):] = st[0], tg[0]
+        out = steer_iteration(sdf, robot_dev, st, tg, key, np.uint32(it), cfg.steer, cfg.steps,
+                              goals, sg)
+        states, controls, dts, steps, _, hits = jax.device_get(out)
+        steps = steps[: len(idx)]
+        backing[idx] = False
+        for j, p in enumerate(idx.tolist()):
+            n = int(steps[j])
+            inside = np.flatnonzero((hits[j, :n] & bit[p]) != 0)
+            if len(inside):
+                n = int(inside[0]) + 1
+                arrived[p], active[p] = True, False
+            if n:
+                traj_s[p] = np.concatenate([traj_s[p], states[j, 1:n + 1]])
+                traj_u[p] = np.concatenate([traj_u[p], controls[j, :n]])
+                traj_dt[p] = np.concatenate([traj_dt[p], dts[j, :n]])
+                state[p] = states[j, n]
+        grew = progress[idx] > best[idx]
+        best[idx] = np.maximum(best[idx], progress[idx])
+        at_end = (progress[idx] >= n_pts[idx] - 1) & (steps > 0)
+        since[idx] = np.where(grew | at_end | back_now, 0, since[idx] + 1)
+        stuck = idx[((steps == 0) & ~back_now) | (since[idx] >= cfg.stall_iters)]
+        stuck = stuck[active[stuck]]
+        for p in stuck.tolist():
+            if retries[p] >= cfg.retries:
+                active[p] = False
+                continue
+            retries[p] += 1
+            keep = max(len(traj_u[p]) - cfg.rewind, 0)
+            traj_s[p], traj_u[p], traj_dt[p] = traj_s[p][:keep], traj_u[p][:keep], traj_dt[p][:keep]
+            state[p] = traj_s[p][-1] if keep else starts[p]
+            backing[p], noisy[p], since[p] = True, True, 0
+            best[p] = progress[p] = max(progress[p] - back, 0)
+    trajs = []
+    for p in range(m):
+        s = np.concatenate([np.asarray(starts[p], np.float64)[None], traj_s[p].astype(np.float64)])
+        trajs.append((s, traj_u[p].astype(np.float64), traj_dt[p].astype(np.float64)))
+    return arrived, trajs
+
+
+def check_trajectories(scene: Scene, sdf: SdfGrid, robot: Robot, trajs: list, starts: np.ndarray,
+                       squares: np.ndarray) -> np.ndarray:
+    """bool[M]: the referee's checks (`solution.verify`) on M one-goal trajectories at once.
+
+    Trajectory m must start at starts[m], keep controls and durations in bounds, have every
+    state within STATE_TOL of the float64 RK4 integration of the one before, be valid at
+    every state and SUBSTEPS sub-steps of every step (the grid certificate, pymunk for the
+    states it does not certify), and end inside the square squares[m] (f64[M,4]).
+    """
+    m = len(trajs)
+    ok = np.ones(m, bool)
+    lim = np.array([float(robot.a_max), float(robot.omega_max)]) + BOUND_TOL
+    subs, owner = [], []
+    for k, (s, u, dt) in enumerate(trajs):
+        if len(u) == 0 or np.max(np.abs(s[0] - starts[k])) > 1e-3:
+            ok[k] = False
+            continue
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(u)) and np.all(np.isfinite(dt))):
+            ok[k] = False
+            continue
+        if np.any((dt <= 0) | (dt > MAX_DT + BOUND_TOL)) or np.any(np.abs(u) > lim):
+            ok[k] = False
+            continue
+        end = s[-1, :2]
+        if np.any(np.abs(end - squares[k, :2]) > squares[k, 2:]):
+            ok[k] = False
+            continue
+        subs.append((s, u, dt))
+        owner.append(k)
+    if not owner:
+        return ok
+    s_all = np.concatenate([s[:-1] for s, _, _ in subs])
+    u_all = np.concatenate([u for _, u, _ in subs])
+    dt_all = np.concatenate([dt for _, _, dt in subs])
+    nxt = np.concatenate([s[1:] for s, _, _ in subs])
+    who = np.repeat(np.asarray(owner), [len(u) for _, u, _ in subs])
+    # substates integrates from states[:-1]: give it the stacked step starts plus one row.
+    sub = substates(robot, np.concatenate([s_all, s_all[-1:]]), u_all, dt_all, SUBSTEPS)
+    bad = np.any(np.abs(sub[-1] - nxt) > STATE_TOL, axis=1)
+    check = np.concatenate([np.stack([s[0] for s, _, _ in subs]),
+                            sub.transpose(1, 0, 2).reshape(-1, robot.dx)])
+    check_who = np.concatenate([np.asarray(owner), np.repeat(who, SUBSTEPS)])
+    certified, body_free = certify(sdf, robot, check)
+    todo = np.flatnonzero(~certified)
+    valid = np.ones(len(check), bool)
+    if len(todo):
+        valid[todo] = is_valid_exact(scene, robot, check[todo], known_free=body_free[todo])
+    ok[np.unique(who[bad])] = False
+    ok[np.unique(check_who[~valid])] = False
+    return ok
+
+
+def _fallback(scene: Scene, sdf: SdfGrid, robot: Robot, rm: Roadmap, squares, a: int, b: int,
+              start, seed: int, cfg: ExperienceConfig):
+    """The grouped search from `start` (at point a) to point b's square, guided by the
+    shared roadmap restricted to goal b. (states, controls, dt) or None."""
+    one = Roadmap(xy=rm.xy, edges=rm.edges, goal_vertex=rm.goal_vertex[b:b + 1],
+                  start_vertex=int(rm.goal_vertex[a]), dist=rm.dist[b:b + 1],
+                  pred=rm.pred[b:b + 1], kd=rm.kd)
+    scene_ab = _with(scene, f"{scene.name}:{a}->{b}", start[:5], squares[b:b + 1])
+    res = grouped_search(scene_ab, sdf, robot, RoadmapGuide(one), start, seed, cfg.search_time,
+                         cfg.search)
+    if not res.solved:
+        return None
+    _, s, u, dt = res.tree.path_to(res.node)
+    s = s.astype(np.float64)
+    s[0] = start
+    return s, u.astype(np.float64), dt.astype(np.float64)
+
+
+def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str | Robot = "car",
+                    cfg: ExperienceConfig = ExperienceConfig()) -> EnvExperiences:
+    """Every ordered pair's trajectory in one environment (the per-task function).
+
+    Args:
+        cell: e.g. "maze-9"; the scene's start and goals must be its points.
+        index: the environment's number (shard name).
+        scene: the environment.
+        seed: seeds the roadmap, the rollout's jitter and the fallback searches.
+        robot: "car" (the memories are made with the car) or a Robot.
+        cfg: settings.
+
+    Returns:
+        EnvExperiences with `method` u8[K]: METHOD_ROLLOUT, METHOD_SEARCH or METHOD_FAILED.
+    """
+    t0 = time.perf_counter()
+    points = cell_points(cell)
+    check_points(scene, cell, points)
+    robot = make_robot(robot) if isinstance(robot, str) else robot
+    n_p = len(points)
+    pairs = cell_pairs(n_p)
+    k = len(pairs)
+    squares = _goal_squares(scene, points)
+    sdf = scene_sdf(scene)
+    rng = np.random.default_rng([int(seed), int(index)])
+    all_pts = _with(scene, f"{scene.name}:all", np.r_[points[0], 0.0, 0.0, 0.0], squares)
+    rm = build_roadmap(all_pts, sdf, robot, rng, cfg.roadmap)
+    ref, lines = _pair_polylines(rm, pairs)
+    # Follow the car-drivable roadmap's path where it has one (else the full roadmap's).
+    _, car_lines = _pair_polylines(drivable_roadmap(rm, sdf, robot, cfg), pairs)
+    lines = [c if c is not None else ln for c, ln in zip(car_lines, lines)]
+
+    # Start states: at rest at a, heading toward the path ~1.5 m ahead (b if disconnected).
+    toward = np.stack([_resample(ln, 0.5)[min(3, len(_resample(ln, 0.5)) - 1)]
+                       if ln is not None else points[b] for ln, (_, b) in zip(lines, pairs)])
+    starts = _start_states(sdf, scene, robot, points[pairs[:, 0]], toward)
+    method = np.zeros(k, np.uint8)
+    trajs: list = [None] * k
+    can = np.flatnonzero(np.isfinite(ref) & np.all(np.isfinite(starts), axis=1))
+    if len(can):
+        key = jax.random.PRNGKey(int(rng.integers(2**31)))
+        arrived, got = rollout(sdf, robot, starts[can], [lines[i] for i in can], pairs[can, 1],
+                               squares, key, cfg, rng)
+        good = check_trajectories(scene, sdf, robot, got, starts[can], squares[pairs[can, 1]])
+        for j, i in enumerate(can.tolist()):
+            if arrived[j] and good[j]:
+                trajs[i], method[i] = got[j], METHOD_ROLLOUT
+    for i in np.flatnonzero(method == METHOD_FAILED).tolist():
+        if not np.all(np.isfinite(starts[i])):
+            continue
+        a, b = (int(x) for x in pairs[i])
+        got = _fallback(scene, sdf, robot, rm, squares, a, b, starts[i],
+                        int(rng.integers(2**31)), cfg)
+        if got is not None and check_trajectories(scene, sdf, robot, [got], starts[i:i + 1],
+                                                  squares[b:b + 1])[0]:
+            trajs[i], method[i] = got, METHOD_SEARCH
+    ok = method != METHOD_FAILED
+    length = np.array([path_length(t[0]) if t is not None else np.nan for t in trajs])
+    paths = tuple(t[0][:, :2].copy() if t is not None else np.zeros((0, 2)) for t in trajs)
+    return EnvExperiences(cell=cell, index=int(index), scene=scene, points=points, ok=ok,
+                          length=length, paths=paths, reference=ref.astype(np.float64),
+                          seconds=time.perf_counter() - t0, method=method)
+
+
+# --------------------------------------------------------------------------- many environments
+
+
+def _shard_ok(folder, index: int, cell: str) -> bool:
+    path = shard_path(folder, index)
+    if not path.is_file():
+        return False
+    try:
+        ex = EnvExperiences.load(path)
+    except MgmmError:
+        return False
+    return ex.cell == cell and ex.index == index
+
+
+def _task(task: tuple) -> dict:
+    """One environment: make it and write its shard (module level: picklable for workers)."""
+    cell, index, scene_json, seed, out_dir, cfg = task
+    from mgmm_jax.world.scene import scene_from_json
+
+    ex = env_experiences(cell, index, scene_from_json(json.loads(scene_json), f"env {index}"),
+                         seed, "car", cfg)
+    ex.save(out_dir)
+    return {"index": index, "seconds": ex.seconds,
+            "method": np.bincount(ex.method, minlength=3).tolist()}
+
+
+def make_experiences(cell: str, out_dir, scenes=None, n_envs: int = 100, seed: int = 0,
+                     executor: str = "process", workers: int | None = None,
+                     ray_address: str | None = None, progress: bool = True,
+                     time_limit: float | None = None,
+                     cfg: ExperienceConfig = ExperienceConfig()) -> list[EnvExperiences]:
+    """Make (or resume) a cell's experience shards in `out_dir` and return them all.
+
+    Args:
+        cell: e.g. "maze-9".
+        out_dir: shard folder; shards already there that load are kept (resume), corrupt
+            ones are remade.
+        scenes: a folder of `mgmm-scene/1` files (the cell's first `n_envs` by instance
+            number), a list of Scenes, or None: `make_family` samples (`scene_seeds`).
+        n_envs: environments.
+        seed: seeds the generated scenes and every environment's planning.
+        executor, workers, ray_address, progress: see `mgmm_jax.executor.map_tasks`
+            ("serial" runs in this process).
+        time_limit: seconds per environment task (None: no limit).
+        cfg: settings.
+
+    Raises:
+        MgmmError: a bad cell, a scene whose points are not the cell's, an environment
+            that failed.
+    """
+    parse_cell(cell)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if scenes is None:
+        envs = generated_scenes(cell, n_envs, seed)
+    elif isinstance(scenes, (str, Path)):
+        envs = folder_scenes(scenes, cell, n_envs)
+    else:
+        envs = list(scenes)[:n_envs]
+        for s in envs:
+            check_points(s, cell)
+    todo = [i for i in range(len(envs)) if not _shard_ok(out, i, cell)]
+    tasks = [(cell, i, json.dumps(envs[i].to_json()), int(seed), str(out), cfg) for i in todo]
+    errors = []
+    if tasks:
+        if executor == "serial":
+            it = tasks
+            if progress:
+                from tqdm import tqdm
+
+                it = tqdm(tasks, desc=f"experiences {cell}", unit="env")
+            for t in it:
+                _task(t)
+        else:
+            from mgmm_jax.executor import map_tasks
+
+            for res in map_tasks(_task, tasks, executor=executor, workers=workers,
+                                 timeout_s=time_limit, ray_address=ray_address,
+                                 progress=progress, desc=f"experiences {cell}"):
+                if not res.ok:
+                    errors.append(f"env {todo[res.index]}: {res.error}")
+    if errors:
+        raise MgmmError(f"experiences {cell}: {len(errors)} environment(s) failed: "
+                        + "; ".join(errors[:3]))
+    return [EnvExperiences.load(shard_path(out, i)) for i in range(len(envs))]
