@@ -19,8 +19,8 @@ from mgmm_jax.errors import MgmmError
 from mgmm_jax.robots.models import make_robot
 from mgmm_jax.world import families as F
 from mgmm_jax.world.exact import is_valid_exact
+from mgmm_jax.world.published import read_published_obstacles
 from mgmm_jax.world.scene import (
-    dedupe_vertices,
     points_in_obstacles,
     polygon_self_intersects,
     scene_from_json,
@@ -199,7 +199,7 @@ def test_shipped_walls_are_the_published_shared_polygons(fam, grid):
     files = sorted(folder.glob("*.txt"))
     common = None
     for f in files:
-        keys = {np.round(dedupe_vertices(p), 6).tobytes() for p in F._read_polygons(f)}
+        keys = {np.round(p, 6).tobytes() for p in read_published_obstacles(f)}
         common = keys if common is None else common & keys
     shipped = {np.round(w, 6).tobytes() for w in F.make_family(fam).walls(grid)}
     assert shipped == common

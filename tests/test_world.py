@@ -1,8 +1,10 @@
 """Scenes: io, every rejection of docs/formats.md, the published importer, SDF values,
 conservativeness of the fast check against exact geometry."""
 
+import dataclasses
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -98,11 +100,12 @@ def test_save_is_atomic(tmp_path, monkeypatch):
     before = target.read_text()
 
     def boom(*a, **k):
-        raise RuntimeError("disk full")
+        raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(json, "dump", boom)
-    with pytest.raises(RuntimeError):
-        mg.save_scene(scene, target)
+    # The new text is written to the temporary file; the failure comes before the rename.
+    monkeypatch.setattr(os, "fsync", boom)
+    with pytest.raises(OSError):
+        mg.save_scene(dataclasses.replace(scene, name="other"), target)
     assert target.read_text() == before
     assert [p.name for p in tmp_path.iterdir()] == ["s.json"]
 

@@ -46,7 +46,6 @@ import dataclasses
 import functools
 import json
 import math
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -54,7 +53,15 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
+from mgmm_jax.atomic import write_bytes_atomic, write_text_atomic
 from mgmm_jax.errors import MgmmError
+from mgmm_jax.world.published import (
+    GRIDS,
+    PUBLISHED_NAMES,
+    goal_points,
+    published_paths,
+    read_published_obstacles,
+)
 from mgmm_jax.world.scene import (
     Polygon,
     Scene,
@@ -66,8 +73,6 @@ from mgmm_jax.world.scene import (
 
 FAMILY_NAMES = ("random", "curve", "maze", "storage")
 FAMILY_IDS = {"random": 1, "curve": 2, "maze": 3, "storage": 4}
-PUBLISHED_NAMES = {"random": "Random", "curve": "Curves", "maze": "Maze", "storage": "Storage"}
-GRIDS = (2, 3, 4)
 DATA_FORMAT = "mgmm-family/1"
 DATA_DIR = Path(__file__).resolve().parent.parent / "data" / "families"
 LICENSE_COPY = Path(__file__).resolve().parent.parent / "data" / "LICENSE-paper-instances"
@@ -84,9 +89,6 @@ RING_CENTER = np.array([25.0, 25.0])
 # Smallest gap between a clutter polygon and any other obstacle or goal square in the
 # published files (0.1 m raster): ~1.0 m for random, ~0.7 m for the others.
 CLEARANCE = {"random": 1.0, "curve": 0.7, "maze": 0.7, "storage": 0.7}
-CAR_HALF_WIDTH = 0.45
-CAR_RECT = (-0.4, 1.6, -0.45, 0.45)  # car body in its own frame (docs/formats.md)
-REACH_DILATION = CAR_HALF_WIDTH + CELL * math.sqrt(0.5)  # + half a pixel diagonal
 MAX_ATTEMPTS = 25
 PLACE_TRIES = 30  # positions per size
 PLACE_SHRINKS = 8  # each failure of PLACE_TRIES shrinks the object by 2 %, as published
@@ -355,14 +357,14 @@ class Family:
                 ring_occ = raster(arcs)
                 d = ndimage.distance_transform_edt(~ring_occ)
                 blocked |= d <= c_pix
-                near |= d <= REACH_DILATION / CELL
+                near |= d <= _car_footprint().reach_pix
                 polys.extend(arcs)
 
         clutter = cell["clutter"]
         names = list(clutter["classes"])
         probs = np.array([clutter["classes"][k]["p"] for k in names])
         n_obj = int(rng.choice(clutter["counts"]))
-        pad = math.ceil(max(c_pix, REACH_DILATION / CELL)) + 1
+        pad = math.ceil(max(c_pix, _car_footprint().reach_pix)) + 1
         for _ in range(n_obj):
             kind = names[int(rng.choice(len(names), p=probs / probs.sum()))]
             spec = clutter["classes"][kind]
@@ -389,7 +391,7 @@ class Family:
             win[i0 - a0 : i0 - a0 + h, j0 - b0 : j0 - b0 + w] = m
             d = ndimage.distance_transform_edt(~win)
             blocked[a0:a1, b0:b1] |= d <= c_pix
-            near[a0:a1, b0:b1] |= d <= REACH_DILATION / CELL
+            near[a0:a1, b0:b1] |= d <= _car_footprint().reach_pix
 
         scene = Scene(
             name=f"{self.name}-{grid * grid}-gen-{seed:05d}",
@@ -527,7 +529,7 @@ def _static_layers(name: str, grid: int) -> dict:
         "walls": tuple(walls),
         "occ": occ,
         "blocked": d_keep <= fam.clearance / CELL,
-        "near": d_walls <= REACH_DILATION / CELL,
+        "near": d_walls <= _car_footprint().reach_pix,
     }
     for v in out.values():
         if isinstance(v, np.ndarray):
@@ -540,8 +542,9 @@ def _start_valid(scene: Scene) -> bool:
     from mgmm_jax.world.exact import is_valid_exact
 
     x, y = scene.start[:2]
-    lo = np.array([x + CAR_RECT[0], y + CAR_RECT[2]]) - 0.1
-    hi = np.array([x + CAR_RECT[1], y + CAR_RECT[3]]) + 0.1
+    xmin, xmax, ymin, ymax = _car_footprint().rect
+    lo = np.array([x + xmin, y + ymin]) - 0.1
+    hi = np.array([x + xmax, y + ymax]) + 0.1
     near = tuple(
         o for o in scene.obstacles
         if np.all(o.vertices.max(axis=0) >= lo) and np.all(o.vertices.min(axis=0) <= hi)
@@ -557,11 +560,28 @@ def _car():
     return make_robot("car")
 
 
+@dataclasses.dataclass(frozen=True)
+class _Footprint:
+    rect: tuple  # (xmin, xmax, ymin, ymax) of the car body in its own frame
+    half_width: float
+    reach_pix: float  # obstacle dilation (pixels) of the reachability test
+
+
+@functools.lru_cache(maxsize=1)
+def _car_footprint() -> _Footprint:
+    """The car's body rectangle from the robot model (loaded on first use: it imports jax)."""
+    rect = tuple(float(v) for v in np.asarray(_car().rect, dtype=np.float64))
+    half_width = max(-rect[2], rect[3])
+    # + half a pixel diagonal: the raster marks pixel centres, the body may reach a corner
+    return _Footprint(rect, half_width, (half_width + CELL * math.sqrt(0.5)) / CELL)
+
+
 def _reachable(near: np.ndarray, start, goals) -> bool:
     """Every goal square holds free pixels (obstacles dilated by the car's half-width) of
     a component under the start car (heading 0)."""
     free = ~near
-    m = math.ceil(CAR_HALF_WIDTH / CELL)
+    foot = _car_footprint()
+    m = math.ceil(foot.half_width / CELL)
     free[:m], free[-m:], free[:, :m], free[:, -m:] = False, False, False, False
     labels, _ = ndimage.label(free)
 
@@ -571,8 +591,8 @@ def _reachable(near: np.ndarray, start, goals) -> bool:
         return labels[i0 : i1 + 1, j0 : j1 + 1]
 
     x, y = start
-    seeds = set(np.unique(window(x + CAR_RECT[0], x + CAR_RECT[1], y + CAR_RECT[2],
-                                 y + CAR_RECT[3]))) - {0}
+    xmin, xmax, ymin, ymax = foot.rect
+    seeds = set(np.unique(window(x + xmin, x + xmax, y + ymin, y + ymax))) - {0}
     if not seeds:
         return False
     for gx, gy in goals:
@@ -596,17 +616,6 @@ def make_family(name: str) -> Family:
 # --------------------------------------------------------------------------- extraction
 
 
-def _read_polygons(path: Path) -> list[np.ndarray]:
-    """A published obstacle file, parsed fast (no validation; see published.py for that)."""
-    vals = np.array(path.read_text().split(), dtype=np.float64)
-    polys, pos = [], 1
-    for _ in range(int(vals[0])):
-        n = int(vals[pos])
-        polys.append(vals[pos + 1 : pos + 1 + 2 * n].reshape(n, 2))
-        pos += 1 + 2 * n
-    return polys
-
-
 def _indices(folder: Path) -> list[int]:
     return sorted(int(p.stem) for p in folder.glob("*.txt") if p.stem.isdigit())
 
@@ -617,7 +626,7 @@ def published_cell_stats(root, name: str, grid: int) -> dict:
     folder = Path(root) / "Obstacles" / f"{PUBLISHED_NAMES[name]}_{grid}"
     counts, areas = [], []
     for i in _indices(folder):
-        polys = _read_polygons(folder / f"{i}.txt")
+        polys = read_published_obstacles(published_paths(root, name, grid, i)[0])
         counts.append(len(polys))
         areas.append(sum(polygon_area(p) for p in polys))
     if not counts:
@@ -631,12 +640,6 @@ def published_cell_stats(root, name: str, grid: int) -> dict:
         "method": "over Obstacles/<Scene>_<g>/*.txt: count = number of polygons, "
                   "area = sum of their shoelace areas (they never overlap)",
     }
-
-
-def _read_goal_points(root: Path, name: str, grid: int) -> np.ndarray:
-    path = root / "goalPosition" / f"{PUBLISHED_NAMES[name]}Points_{grid}.txt"
-    rows = [line.split(",") for line in path.read_text().split() if line.strip()]
-    return np.asarray(rows, dtype=np.float64)
 
 
 def _circumcenter(a, b, c) -> np.ndarray:
@@ -779,7 +782,8 @@ def _ring_mask(p: np.ndarray, radius: float) -> int:
 def extract_cell(root: Path, name: str, grid: int) -> dict:
     """The package data of one family and grid, from the published folder."""
     folder = root / "Obstacles" / f"{PUBLISHED_NAMES[name]}_{grid}"
-    variants = [_read_polygons(folder / f"{i}.txt") for i in _indices(folder)]
+    variants = [read_published_obstacles(published_paths(root, name, grid, i)[0])
+                for i in _indices(folder)]
     if not variants:
         raise MgmmError(f"{folder}: no published obstacle files")
     key = lambda p: np.round(p, 6).tobytes()
@@ -850,7 +854,7 @@ def extract_cell(root: Path, name: str, grid: int) -> dict:
         spec["observed"] = len(pars)
         classes[kind] = spec
     cell = {
-        "goal_points": _read_goal_points(root, name, grid).tolist(),
+        "goal_points": goal_points(root, name, grid).tolist(),
         "walls": [w.tolist() for w in walls],
         "clutter": {"counts": counts, "classes": classes, "unclassified": other},
         "published": published_cell_stats(root, name, grid),
@@ -887,11 +891,12 @@ def extract(root, out_dir=DATA_DIR, families=FAMILY_NAMES, progress=None) -> lis
                 progress(f"{name} {grid}")
             data["grids"][str(grid)] = extract_cell(root, name, grid)
         path = out_dir / f"{name}.json"
-        path.write_text(json.dumps(data, separators=(",", ":")) + "\n")
+        write_text_atomic(path, json.dumps(data, separators=(",", ":")) + "\n")
         written.append(path)
     lic = root / "LICENSE"
     if lic.is_file():
-        shutil.copyfile(lic, LICENSE_COPY if out_dir == DATA_DIR else out_dir / lic.name)
+        write_bytes_atomic(LICENSE_COPY if out_dir == DATA_DIR else out_dir / lic.name,
+                           lic.read_bytes())
     _family_data.cache_clear()
     _static_layers.cache_clear()
     return written

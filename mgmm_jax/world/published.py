@@ -240,19 +240,6 @@ def read_published_results(root, planner: str, family: str, grid: int) -> list[d
     return rows
 
 
-def match_published(rows: list[dict], scene: Scene) -> dict | None:
-    """The published line whose start and goal coordinates are those of `scene`.
-
-    Several instances share a start; lines are in instance order, so callers that need the
-    i-th such instance should use `published_by_instance`.
-    """
-    start = tuple(np.round(scene.start[:2], 3))
-    for r in rows:
-        if tuple(np.round(r["start"], 3)) == start and len(r["goals"]) == scene.n_goals:
-            return r
-    return None
-
-
 def published_by_instance(root, planner: str, family: str, grid: int) -> dict[int, dict]:
     """Published result lines keyed by instance index.
 
