@@ -1,4 +1,9 @@
-"""The benchmark runner: rows, resume and repair, summary, arguments, workers."""
+"""The benchmark: rows (errors with their message), resume and repair, the summary and its
+statistics, arguments, workers (pinned, a hung run killed, a crashed run rerun).
+
+The executor itself (a worker that dies, a task that hangs, Ray) is tested in
+tests/test_executor.py; here the bench's side of it: what a crashed run writes.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,8 @@ from pathlib import Path
 import pytest
 
 from mgmm_jax import bench
+from mgmm_jax.bench import run as bench_run
+from mgmm_jax.executor import available_cores, worker_cores
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "mgmm_jax" / "data" / "examples"
@@ -24,9 +31,18 @@ def _rows(path):
         return list(csv.DictReader(fh))
 
 
+def _table_row(text, prefix):
+    line = next(ln for ln in text.splitlines() if ln.startswith(prefix))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+def _col(name):
+    return bench.summary.COLUMNS.index(name)
+
+
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
-    """A solvable scene, one whose start is invalid for every robot, and a broken file.
+    """A solvable scene, one whose start is invalid for the car, and a broken file.
 
     Named so that the cheap ones sort last: the resume test truncates the last row.
     """
@@ -34,7 +50,8 @@ def scenes(tmp_path_factory):
     shutil.copy(EXAMPLES / "random-4-000.json", d / "a-random.json")
     data = json.loads((EXAMPLES / "random-4-000.json").read_text())
     data["name"] = "invalid-start"
-    data["start"]["state"] = [0.2, 42.5, 0.0, 0.0, 0.0]  # the rear bumper leaves the bounds
+    # a valid point (the loader accepts it), but the car's rear bumper leaves the bounds
+    data["start"]["state"] = [0.2, 42.5, 0.0, 0.0, 0.0]
     (d / "b-invalid.json").write_text(json.dumps(data))
     (d / "c-broken.json").write_text('{"format": "mgmm-scene/1", "name": ')
     return d
@@ -59,23 +76,45 @@ def test_one_row_per_run_with_the_formats_columns(results):
     assert header[:11] == ["scene", "family", "goals", "instance", "robot", "planner", "seed",
                            "solved", "runtime_s", "length", "reason"]
     assert tuple(header) == bench.COLUMNS
+    for new in ("time_guide", "error", "time_memory", "time_map", "instance_seed", "compile_s"):
+        assert new in header
     rows = {r["scene"]: r for r in _rows(results)}
     assert set(rows) == {"random-4-000", "invalid-start", "c-broken"}
     ok = rows["random-4-000"]
     assert (ok["family"], ok["goals"], ok["robot"], ok["planner"], ok["seed"]) == (
         "random", "3", "car", "dromos", "0")
-    assert ok["warm"] == "0" and ok["time_limit"] == TIME_LIMIT
-    assert 0 < float(ok["runtime_s"]) < 3 * float(TIME_LIMIT)
-    if ok["solved"] == "1":
-        assert float(ok["length"]) > 0 and ok["reason"] == ""
-        assert float(ok["time_sdf"]) > 0 and int(ok["iterations"]) > 0
-    else:
-        assert ok["length"] == "" and ok["reason"]
+    assert ok["time_limit"] == TIME_LIMIT and ok["error"] == ""
+    # 3 goals in an open random scene: solved well inside 5 s
+    assert ok["solved"] == "1" and ok["reason"] == "" and float(ok["length"]) > 0
+    assert float(ok["time_sdf"]) > 0 and int(ok["iterations"]) > 0
+    assert float(ok["time_load"]) > 0 and float(ok["runtime_s"]) >= float(ok["time_load"])
     bad = rows["invalid-start"]
-    assert (bad["solved"], bad["reason"], bad["length"]) == ("0", "invalid_start", "")
-    assert bad["goals"] == "3"
+    assert (bad["solved"], bad["reason"], bad["length"], bad["goals"]) == ("0", "refused", "",
+                                                                           "3")
+    assert bad["error"].startswith("PlanningError: ") and "start state" in bad["error"]
     broken = rows["c-broken"]
     assert (broken["solved"], broken["reason"]) == ("0", "scene_error")
+    assert broken["error"].startswith("SceneError: ") and "c-broken.json" in broken["error"]
+
+
+def test_bad_scenes_are_errors_left_out_of_the_timings(results):
+    """Issue 12: one broken scene, one invalid start, one good scene -> 1 solved, 2 errors,
+    and the good scene's time alone as the median."""
+    text = bench.summarize(results)
+    assert "3 runs in " in text
+    assert ": 1 solved, 2 errors (refused 1, scene_error 1), 0 at the time limit." in text
+    good = next(r for r in _rows(results) if r["scene"] == "random-4-000")
+    # the invalid start shares the good scene's group (random, 3 goals)
+    cells = _table_row(text, "| random | 3 | car | dromos |")
+    assert cells[_col("runs")] == "2" and cells[_col("errors")] == "1"
+    assert cells[_col("solved %")] == "50.0" and cells[_col("time limit")] == "0"
+    which = "time warm" if good["warm"] == "1" else "time cold"
+    assert cells[_col(which)] == f"{float(good['runtime_s']):.3f}"
+    if which == "time warm":
+        assert cells[_col("time solved")] == cells[_col("time warm")]
+    broken = _table_row(text, "| - | - | car | dromos |")
+    assert broken[_col("runs")] == "1" and broken[_col("errors")] == "1"
+    assert {broken[_col(c)] for c in ("time warm", "time cold", "trimmed", "length")} == {"-"}
 
 
 def test_resume_skips_done_runs_and_repairs_a_truncated_line(scenes, results, capsys):
@@ -96,6 +135,52 @@ def test_resume_skips_done_runs_and_repairs_a_truncated_line(scenes, results, ca
     assert all(len(r) == len(bench.COLUMNS) and None not in r.values() for r in after)
 
 
+def test_a_crashed_run_is_a_row_and_runs_again_on_resume(scenes, tmp_path, monkeypatch,
+                                                         capsys):
+    out = tmp_path / "crash.csv"
+    real = bench_run.run_task
+
+    def crash_on_random(job):
+        if job.task.scene == "random-4-000":
+            raise RuntimeError("boom\nin two lines")
+        return real(job)
+
+    monkeypatch.setattr(bench_run, "run_task", crash_on_random)  # workers=1: this process
+    assert bench.main(_argv(scenes, out, "--no-summary")) == 1
+    err = capsys.readouterr().err
+    assert "crashed" in err and "Traceback" in err and "crash_on_random" in err
+    rows = {r["scene"]: r for r in _rows(out)}
+    assert len(rows) == 3
+    assert (rows["random-4-000"]["reason"], rows["random-4-000"]["error"]) == (
+        "crashed", "RuntimeError: boom in two lines")
+    assert "crashed 1" in bench.summarize(out)
+
+    monkeypatch.setattr(bench_run, "run_task", real)
+    assert bench.main(_argv(scenes, out, "--no-summary")) == 0
+    err = capsys.readouterr().err
+    assert "1 crashed run will run again" in err and "2 already in" in err
+    rows = {r["scene"]: r for r in _rows(out)}
+    assert len(rows) == 3 and rows["random-4-000"]["reason"] != "crashed"
+
+
+def test_a_run_that_hangs_is_killed_and_the_others_still_run(scenes, tmp_path):
+    """A scene 'file' that is a named pipe nobody writes: reading it blocks for ever."""
+    fifo = tmp_path / "hangs.json"
+    os.mkfifo(fifo)
+    good = bench.Task("random-4-000", "car", "dromos", 0, str(scenes / "b-invalid.json"),
+                      None, (("scene", "invalid-start"),))
+    hung = bench.Task("hangs", "car", "dromos", 0, str(fifo), None, (("scene", "hangs"),))
+    tasks = [hung, good, good]
+    got = list(bench.run_tasks(tasks, 5.0, workers=2, hang_s=3.0))
+    assert len(got) == 3
+    by_scene = {}
+    for task, row, _tb in got:
+        by_scene.setdefault(task.scene, []).append(row)
+    (row,) = by_scene["hangs"]
+    assert (row["reason"], row["error"], row["solved"]) == ("crashed", "timeout after 3 s", 0)
+    assert [r["reason"] for r in by_scene["random-4-000"]] == ["refused", "refused"]
+
+
 def test_results_file_drops_bad_lines_and_updates_columns(tmp_path):
     path = tmp_path / "old.csv"
     path.write_text("scene,robot,planner,seed,solved\n"
@@ -104,29 +189,34 @@ def test_results_file_drops_bad_lines_and_updates_columns(tmp_path):
                     "s3,car,dromos,0,0\n"
                     "s4,car,dr")
     logged = []
-    out = bench.ResultsFile(path, 10.0, log=logged.append)
-    out.close()
-    assert out.done == {("s1", "car", "dromos", "0"), ("s3", "car", "dromos", "0")}
+    with bench.ResultsFile(path, 10.0, log=logged.append) as out:
+        assert out.done == {("s1", "car", "dromos", "0"), ("s3", "car", "dromos", "0")}
     assert len(logged) == 2
     rows = _rows(path)
     assert [r["scene"] for r in rows] == ["s1", "s3"]
     assert tuple(rows[0]) == bench.COLUMNS
 
 
-def test_results_file_refuses_another_time_limit_and_foreign_csv(results, tmp_path):
+def test_results_file_refuses_another_time_limit_a_foreign_csv_and_a_second_writer(
+        results, tmp_path):
     with pytest.raises(bench.BenchError, match="time limit"):
         bench.ResultsFile(results, 7.0)
     other = tmp_path / "other.csv"
     other.write_text("a,b\n1,2\n")
     with pytest.raises(bench.BenchError, match="not a bench results file"):
         bench.ResultsFile(other, 10.0)
+    path = tmp_path / "locked.csv"
+    with bench.ResultsFile(path, 10.0), pytest.raises(bench.BenchError, match="another bench"):
+        bench.ResultsFile(path, 10.0)
+    bench.ResultsFile(path, 10.0).close()  # free again
 
 
 def test_summary_table(results, capsys):
     text = bench.summarize(results)
     lines = text.splitlines()
     assert lines[0].startswith("| family | goals | robot | planner | runs | solved % |")
-    assert "| time warm |" in lines[0] and "| pub length | ratio |" in lines[0]
+    assert "| time warm | time solved | trimmed | q1 | q3 | time cold |" in lines[0]
+    assert "| pub length | ratio |" in lines[0] and "| errors | time limit |" in lines[0]
     assert any(ln.startswith("| random | 3 | car | dromos | 2 |") for ln in lines)
     assert bench.main(["--summary-only", str(results)]) == 0
     assert capsys.readouterr().out.startswith("| family | goals |")
@@ -145,13 +235,37 @@ def test_summary_medians_and_published_ratio(tmp_path):
          "published_time": "0.6"},
         {**base, "scene": "m3", "seed": "0", "solved": "0", "reason": "time_limit",
          "runtime_s": "10", "warm": "1", "published_solved": "0"},
+        {**base, "scene": "m4", "seed": "0", "solved": "0", "reason": "crashed",
+         "error": "worker died (exit code -9)", "warm": "1", "runtime_s": "0.01"},
     ]
-    bench._write_csv_atomic(path, rows)
-    line = next(ln for ln in bench.summarize(path).splitlines() if ln.startswith("| maze"))
-    cells = [c.strip() for c in line.strip("|").split("|")]
-    # runs, solved %, pub solved %, length, pub length, ratio, warm, cold, pub time
-    assert cells[4:13] == ["3", "66.7", "66.7", "100.0", "100.0", "1.000", "5.250", "9.000",
-                           "0.500"]
+    bench.write_csv_atomic(path, rows)
+    cells = _table_row(bench.summarize(path), "| maze")
+    names = ["runs", "solved %", "errors", "time limit", "pub solved %", "length", "pub length",
+             "ratio", "time warm", "time solved", "time cold", "pub time"]
+    # the crashed run is a run and an error, in no timing; the time-limit run is in "time warm"
+    assert [cells[_col(n)] for n in names] == ["4", "50.0", "1", "1", "66.7", "100.0", "100.0",
+                                               "1.000", "5.250", "0.500", "9.000", "0.500"]
+
+
+def test_trimmed_mean_and_quartiles_against_a_hand_computed_example(tmp_path):
+    times = [1, 2, 3, 4, 10, 20, 30, 1000]  # shuffled below
+    # 8 runs: drop the 2 fastest and the 2 slowest, mean of 3, 4, 10, 20 = 9.25
+    assert bench.trimmed_mean(times) == pytest.approx(9.25)
+    assert bench.median(times) == pytest.approx(7.0)
+    # linear quartiles: positions 1.75 and 5.25 of the sorted values
+    assert bench.quartiles(times) == pytest.approx((2.75, 22.5))
+    assert bench.trimmed_mean([5.0, 1.0, 3.0]) == pytest.approx(3.0)  # floor(0.75) = 0 cut
+    assert bench.trimmed_mean([]) is None and bench.quartiles(["", "x"]) == (None, None)
+
+    path = tmp_path / "t.csv"
+    order = [30, 1, 1000, 4, 2, 20, 3, 10]
+    bench.write_csv_atomic(path, [
+        {"scene": f"s{i}", "family": "curve", "goals": "3", "robot": "snake",
+         "planner": "dromos", "seed": "0", "solved": "1", "length": "5", "runtime_s": str(t),
+         "warm": "1", "time_limit": "10"} for i, t in enumerate(order)])
+    cells = _table_row(bench.summarize(path), "| curve | 3 | snake | dromos |")
+    assert [cells[_col(n)] for n in ("time warm", "trimmed", "q1", "q3")] == [
+        "7.000", "9.250", "2.750", "22.500"]
 
 
 @pytest.mark.parametrize("argv", [
@@ -165,6 +279,10 @@ def test_summary_medians_and_published_ratio(tmp_path):
     ["--published", str(TEST_DATA), "--families", "maze", "--grids", "2", "--out", "o.csv"],
     ["--scenes", str(EXAMPLES), "--time-limit", "0", "--out", "o.csv"],
     ["--scenes", str(EXAMPLES), "--workers", "0", "--out", "o.csv"],
+    ["--scenes", str(EXAMPLES), "--hang-timeout", "0", "--out", "o.csv"],
+    ["--scenes", str(EXAMPLES), "--ray-address", "auto", "--out", "o.csv"],
+    ["--scenes", str(EXAMPLES), "--executor", "ray", "--no-pin", "--out", "o.csv"],
+    ["--scenes", str(EXAMPLES), "--executor", "dask", "--out", "o.csv"],
     ["--summary-only", "/does/not/exist.csv"],
 ])
 def test_bad_arguments_exit_2_with_one_line(argv, capsys, tmp_path, monkeypatch):
@@ -175,10 +293,26 @@ def test_bad_arguments_exit_2_with_one_line(argv, capsys, tmp_path, monkeypatch)
     assert not (tmp_path / "o.csv").exists()
 
 
+def test_planner_names_come_from_the_registry():
+    from mgmm_jax.planners import PLANNER_NAMES
+
+    assert bench.planner_names() == tuple(PLANNER_NAMES)
+    planners = next(a for a in bench.parser()._actions if a.dest == "planners")
+    assert tuple(planners.choices) == tuple(PLANNER_NAMES)
+
+
 def test_parse_int_ranges():
     assert bench.parse_int_ranges(["100-102", "7", "101"], "x") == [100, 101, 102, 7]
     with pytest.raises(bench.BenchError):
         bench.parse_int_ranges(["5-3"], "x")
+
+
+def test_generated_scene_names_give_the_instance_seed(tmp_path):
+    data = json.loads((EXAMPLES / "random-4-000.json").read_text())
+    data["name"] = "storage-9-gen-00042"
+    (tmp_path / "g.json").write_text(json.dumps(data))
+    (task,) = bench.build_tasks(bench.Selection(scenes=[tmp_path]))
+    assert dict(task.static)["instance_seed"] == 42
 
 
 def test_published_folder_runs_without_conversion(tmp_path, scenes):
@@ -191,6 +325,7 @@ def test_published_folder_runs_without_conversion(tmp_path, scenes):
     (row,) = _rows(out)
     assert (row["scene"], row["family"], row["goals"], row["instance"]) == (
         "random-4-000", "random", "3", "0")
+    assert row["worker"] == str(available_cores()[0])
     assert float(row["time_load"]) > 0
     assert float(row["runtime_s"]) >= float(row["time_load"])
 
@@ -202,24 +337,25 @@ def test_published_results_attached(shared_root):
     assert float(f["published_time"]) > 0
     assert pub.fields("dromos", "snake", "random", 2, 100) == {}
     data = json.loads((EXAMPLES / "random-4-000.json").read_text())
-    assert bench._match_published(shared_root, "random-4-000", "random", data) == (
+    assert bench.match_published(shared_root, "random-4-000", "random", data) == (
         "random", 2, 0)
-    assert bench._match_published(shared_root, "random-4-001", "random", data) is None
+    assert bench.match_published(shared_root, "random-4-001", "random", data) is None
 
 
 def test_spawned_workers_are_pinned_and_count_cold_runs(scenes, tmp_path):
-    """Two spawned workers (cheap runs: the start is invalid, so nothing compiles)."""
+    """Two spawned workers on their own cores (runs of the real planner on a good scene)."""
+    cores = available_cores()
+    if len(cores) < 2:
+        pytest.skip(f"needs 2 cores to tell two pinned workers apart; this machine gives {cores}")
     out = tmp_path / "w.csv"
-    assert bench.main(["--scenes", str(scenes / "b-invalid.json"), "--robots", "car", "snake",
-                       "--seeds", "0-2", "--workers", "2", "--out", str(out),
-                       "--no-summary"]) == 0
+    assert bench.main(["--scenes", str(scenes / "a-random.json"), "--robots", "car",
+                       "--seeds", "0-3", "--workers", "2", "--time-limit", TIME_LIMIT,
+                       "--out", str(out), "--no-summary"]) == 0
     rows = _rows(out)
-    assert len(rows) == 6 and {r["reason"] for r in rows} == {"invalid_start"}
+    assert len(rows) == 4 and all(r["error"] == "" for r in rows)
     workers = {r["worker"] for r in rows}
-    assert workers <= {str(c) for c in bench._cores(2)}
-    if len(set(bench._cores(2))) < 2:
-        return  # one core: both workers share it, so the worker column cannot tell them apart
+    assert workers <= {str(c) for c in worker_cores(2)} and len(workers) == 2
     # every worker's first run of each (planner, robot) is cold, and only that one
-    cold = {(r["worker"], r["robot"]) for r in rows if r["warm"] == "0"}
-    assert len(cold) == sum(r["warm"] == "0" for r in rows)
-    assert cold == {(r["worker"], r["robot"]) for r in rows}
+    cold = [(r["worker"], r["robot"]) for r in rows if r["warm"] == "0"]
+    assert len(set(cold)) == len(cold)
+    assert set(cold) == {(r["worker"], r["robot"]) for r in rows}
