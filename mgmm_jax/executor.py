@@ -93,7 +93,8 @@ class Outcome:
     traceback: str = ""
 
 
-def _one_line(exc: BaseException) -> str:
+def error_line(exc: BaseException) -> str:
+    """An exception as one line, "Type: message" (the form of `Outcome.error`)."""
     msg = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
 
@@ -104,7 +105,7 @@ def _call(fn: Callable, task) -> tuple[bool, object, str, float, str]:
     try:
         value = fn(task)
     except Exception as exc:  # noqa: BLE001 - one task's bug must not end the batch
-        return False, None, _one_line(exc), time.perf_counter() - t0, traceback.format_exc()
+        return False, None, error_line(exc), time.perf_counter() - t0, traceback.format_exc()
     return True, value, "", time.perf_counter() - t0, ""
 
 
@@ -240,7 +241,7 @@ def _worker_main(conn, fn, core: int | None, compilation_cache: bool) -> None:
 
             enable_compilation_cache()
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises it
-        conn.send(("start-failed", _one_line(exc)))
+        conn.send(("start-failed", error_line(exc)))
         return
     conn.send(("ready",))
     try:
@@ -253,7 +254,7 @@ def _worker_main(conn, fn, core: int | None, compilation_cache: bool) -> None:
             try:
                 conn.send((index, ok, value, error, seconds, tb))
             except Exception as exc:  # noqa: BLE001 - e.g. a value that does not pickle
-                conn.send((index, False, None, f"result not sent: {_one_line(exc)}", seconds,
+                conn.send((index, False, None, f"result not sent: {error_line(exc)}", seconds,
                            traceback.format_exc()))
     except (KeyboardInterrupt, EOFError, BrokenPipeError):
         pass
@@ -515,7 +516,7 @@ def _map_ray(fn, tasks: Sequence, workers, timeout_s, ray_address, compilation_c
                         start_failures += 1
                         if start_failures >= _MAX_START_FAILURES:
                             raise ExecutorError(f"executor 'ray': {start_failures} workers in a "
-                                                f"row failed to start: {_one_line(exc)}") from None
+                                                f"row failed to start: {error_line(exc)}") from None
                     else:
                         remaining -= 1
                         yield Outcome(i, False, None, _ray_failure(ray, exc),
@@ -554,4 +555,4 @@ def _ray_failure(ray, exc: BaseException) -> str:
     if isinstance(exc, crashed):
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         return f"worker died ({type(exc).__name__}{': ' + first if first else ''})"
-    return _one_line(exc)
+    return error_line(exc)
