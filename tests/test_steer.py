@@ -1,14 +1,20 @@
 """The batched steering kernel: valid prefixes, bounds, jit vs eager, vmap vs loop,
 no retrace, determinism."""
 
-import chex
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import mgmm_jax as mg
 from mgmm_jax.planning.solution import SUBSTEPS, substates
-from mgmm_jax.planning.steer import SteerConfig, steer_batch, steer_one
+from mgmm_jax.planning.steer import (
+    SteerConfig,
+    pad_goals,
+    steer_batch,
+    steer_iteration,
+    steer_one,
+)
 from mgmm_jax.world.scene import scene_from_json
 from mgmm_jax.world.sdf import scene_sdf
 
@@ -84,23 +90,29 @@ def test_jit_matches_eager_and_vmap_matches_loop(maze_scene):
 
 
 def test_no_retrace_across_scenes_of_one_bucket(example_scenes):
+    """The production kernel `steer_iteration`, called as `extend_tree` calls it, compiles
+    once for every scene of one SDF bucket, goal count <= 16 and batch size."""
     robot = mg.make_robot("car").to_device()
-    cfg = SteerConfig(jitter=0.1)  # a fresh config: its own cache entry, counted from zero
-    traced = chex.assert_max_traces(n=1)(steer_one)
-    fn = jax.jit(jax.vmap(traced, in_axes=(None, None, None, None, 0, 0, 0)),
-                 static_argnums=(2, 3))
-    shapes = set()
+    # A config no other test uses: its own cache entry, so the count starts from zero here.
+    cfg = SteerConfig(jitter=0.1234)
+    key = jax.random.PRNGKey(0)
+    before = steer_iteration._cache_size()
+    shapes, calls = set(), 0
     for i, scene in enumerate(example_scenes.values()):
         sdf = scene_sdf(scene)
         shapes.add(sdf.shape)
+        goals = jnp.asarray(pad_goals(scene.goals))
         s, t = valid_starts(scene, robot, 16, i)
         s = np.resize(s, (16, robot.dx)).astype(np.float32)
         t = np.resize(t, (16, 2)).astype(np.float32)
-        keys = jax.random.split(jax.random.PRNGKey(i), 16)
         for it in range(3):
-            fn(sdf, robot, cfg, 20, s, t, keys)
-    assert len(shapes) == 1 and len(example_scenes) >= 3
-    chex.clear_trace_counter()
+            signs = np.zeros(16, np.float32) if it else np.ones(16, np.float32)
+            out = steer_iteration(sdf, robot, s, t, key, np.uint32(it), cfg, 20, goals, signs)
+            jax.block_until_ready(out)
+            calls += 1
+    assert len(shapes) == 1 and len(example_scenes) >= 3 and calls >= 9
+    assert len({sc.n_goals for sc in example_scenes.values()}) >= 2  # goal padding exercised
+    assert steer_iteration._cache_size() == before + 1
 
 
 def test_determinism_by_seed(maze_scene):
