@@ -6,26 +6,57 @@ The public surface takes and returns numpy arrays::
     scene = mg.load_scene("scene.json")
     robot = mg.make_robot("car")
     ok = mg.is_valid(scene, robot, states)
+
+`import mgmm_jax` is cheap: every public name is imported on first use (PEP 562), so a
+command that only reads a scene does not pay for jax, scipy, pymunk or matplotlib.
 """
 
-from mgmm_jax.errors import (
-    MgmmError,
-    PlanningError,
-    RobotError,
-    SceneError,
-    SolutionError,
-)
-from mgmm_jax.planners import PLANNER_NAMES, make_planner, plan
-from mgmm_jax.planning.solution import Solution, VerifyResult, load_solution, verify
-from mgmm_jax.planning.steer import SteerConfig, steer
-from mgmm_jax.robots import ROBOT_NAMES, Robot, make_robot, simulate
-from mgmm_jax.world.exact import is_valid_exact
-from mgmm_jax.world.families import make_family
-from mgmm_jax.world.published import convert_folder, load_published
-from mgmm_jax.world.scene import Box, Circle, Polygon, Scene, load_scene, save_scene
-from mgmm_jax.world.sdf import SdfGrid, build_sdf, is_valid
+from __future__ import annotations
+
+import importlib
+import importlib.util
 
 __version__ = "0.1.0"
+
+# Public name -> "module:attribute". The module is imported when the name is first read.
+_LAZY = {
+    "MgmmError": "mgmm_jax.errors:MgmmError",
+    "PlanningError": "mgmm_jax.errors:PlanningError",
+    "RobotError": "mgmm_jax.errors:RobotError",
+    "SceneError": "mgmm_jax.errors:SceneError",
+    "SolutionError": "mgmm_jax.errors:SolutionError",
+    "PLANNER_NAMES": "mgmm_jax.planners:PLANNER_NAMES",
+    "make_planner": "mgmm_jax.planners:make_planner",
+    "plan": "mgmm_jax.planners:plan",
+    "Solution": "mgmm_jax.planning.solution:Solution",
+    "VerifyResult": "mgmm_jax.planning.solution:VerifyResult",
+    "load_solution": "mgmm_jax.planning.solution:load_solution",
+    "verify": "mgmm_jax.planning.solution:verify",
+    "SteerConfig": "mgmm_jax.planning.steer:SteerConfig",
+    "steer": "mgmm_jax.planning.steer:steer",
+    "ROBOT_NAMES": "mgmm_jax.robots.models:ROBOT_NAMES",
+    "Robot": "mgmm_jax.robots.models:Robot",
+    "make_robot": "mgmm_jax.robots.models:make_robot",
+    "simulate": "mgmm_jax.robots.models:simulate",
+    "is_valid_exact": "mgmm_jax.world.exact:is_valid_exact",
+    "make_family": "mgmm_jax.world.families:make_family",
+    "convert_folder": "mgmm_jax.world.published:convert_folder",
+    "load_published": "mgmm_jax.world.published:load_published",
+    "Box": "mgmm_jax.world.scene:Box",
+    "Circle": "mgmm_jax.world.scene:Circle",
+    "Polygon": "mgmm_jax.world.scene:Polygon",
+    "Scene": "mgmm_jax.world.scene:Scene",
+    "load_scene": "mgmm_jax.world.scene:load_scene",
+    "save_scene": "mgmm_jax.world.scene:save_scene",
+    "SdfGrid": "mgmm_jax.world.sdf:SdfGrid",
+    "build_sdf": "mgmm_jax.world.sdf:build_sdf",
+    "is_valid": "mgmm_jax.world.sdf:is_valid",
+    "warm_kernels": "mgmm_jax.warmup:warm_kernels",
+    # Lands with the motion memory; until then reading it raises AttributeError.
+    "load_memory": "mgmm_jax.memory.bundle:load_memory",
+}
+
+
 
 __all__ = [
     "PLANNER_NAMES",
@@ -48,6 +79,7 @@ __all__ = [
     "convert_folder",
     "is_valid",
     "is_valid_exact",
+    "load_memory",
     "load_published",
     "load_scene",
     "load_solution",
@@ -59,4 +91,29 @@ __all__ = [
     "simulate",
     "steer",
     "verify",
+    "warm_kernels",
 ]
+
+# `from mgmm_jax import *` must not fail on a part that has not landed yet.
+if importlib.util.find_spec("mgmm_jax.memory.bundle") is None:
+    __all__.remove("load_memory")
+
+def __getattr__(name: str):
+    target = _LAZY.get(name)
+    if target is None:
+        raise AttributeError(f"module 'mgmm_jax' has no attribute {name!r}")
+    module, attr = target.split(":")
+    try:
+        value = getattr(importlib.import_module(module), attr)
+    except ModuleNotFoundError as exc:
+        # Only a missing module of the table itself becomes AttributeError (a not-yet-landed
+        # part); a missing third-party dependency stays an ImportError with its own name.
+        if exc.name is None or not module.startswith(exc.name):
+            raise
+        raise AttributeError(f"mgmm_jax.{name}: {module} is not available ({exc})") from None
+    globals()[name] = value  # later reads skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))

@@ -5,6 +5,10 @@
 
 With no SCENE it plans the packaged example `maze-9-001` (a published instance). Prints one
 summary line. A bad scene or an invalid start gives exit code 2 and one clear line.
+
+Before the clock starts, every kernel the plan uses is compiled (`mgmm_jax.warmup`; read
+from JAX's persistent cache when an earlier run filled it): the time limit covers reading the
+scene to the verified solution, and the compilation is reported apart as `compile_s`.
 """
 
 from __future__ import annotations
@@ -40,34 +44,62 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--planner", default="dromos", choices=PLANNER_NAMES)
     ap.add_argument("--robot", default="car", choices=ROBOT_NAMES)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--time-limit", type=float, default=10.0)
+    ap.add_argument("--time-limit", type=float, default=10.0,
+                    help="seconds (default 10); the limit covers reading the scene to the "
+                    "verified solution; kernel compilation happens before, reported apart as "
+                    "compile_s")
     ap.add_argument("--out", help="write the mgmm-solution/1 file here")
     ap.add_argument("--png", help="write a picture (tree, roadmap, tour, trajectory) here")
+    ap.add_argument("--layers", default="tree,roadmap,tour,trajectory",
+                    help="what --png draws: a comma list of tree, roadmap, tour, trajectory")
     ap.add_argument("--warm", action="store_true",
                     help="plan once first to compile, then time a second (warm) run")
     ap.add_argument("--all-cores", action="store_true",
                     help="let XLA use every core (by default the run is pinned to one core, "
                     "which measured faster for the planner's small kernels on 2 cores)")
+    ap.add_argument("-v", "--verbose", action="store_true",
+                    help="log the mgmm_jax loggers at INFO to stderr")
     return ap
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
+    if args.verbose:
+        import logging
+
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(name)s: %(message)s"))
+        logger = logging.getLogger("mgmm_jax")
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
+    if args.example and not (EXAMPLES / f"{args.example}.json").is_file():
+        known = ", ".join(sorted(p.stem for p in EXAMPLES.glob("*.json")))
+        print(f"error: --example {args.example!r}: no such example; known: {known}",
+              file=sys.stderr)
+        return 2
     if not args.all_cores:
         pin_to_one_core()
     from mgmm_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()
-    import numpy as np
-
     from mgmm_jax.errors import MgmmError
     from mgmm_jax.planners import plan
+    from mgmm_jax.viz import parse_layers
     from mgmm_jax.world.scene import load_scene
 
+    try:
+        parse_layers(args.layers)
+    except MgmmError as exc:
+        print(f"error: --{exc}", file=sys.stderr)
+        return 2
     if args.scene and args.example:
         print("error: give a SCENE file or --example, not both", file=sys.stderr)
         return 2
     path = Path(args.scene) if args.scene else EXAMPLES / f"{args.example or 'maze-9-001'}.json"
+    from mgmm_jax.warmup import warm_kernels
+
+    # Compile before the clock starts: the limit is the planner's, not the compiler's.
+    compile_s = warm_kernels(args.robot, (args.planner,)).seconds
     try:
         cold = None
         if args.warm:
@@ -84,30 +116,26 @@ def main(argv=None) -> int:
         sol.save(args.out)
     if args.png:
         from mgmm_jax.robots import make_robot
-        from mgmm_jax.viz import render
+        from mgmm_jax.viz import render, tour_paths
 
-        tree = debug.get("tree")
         rm = debug.get("roadmap")
-        tour = None
-        if sol.solved:
-            tour = np.concatenate([scene.start[None, :2], scene.goals[sol.goal_order, :2]])
-        render(args.png, scene, robot=make_robot(args.robot),
-               tree=(tree.states[: tree.size], tree.parent[: tree.size]) if tree else None,
-               roadmap=(rm.xy, rm.edges) if rm is not None else None,
-               trajectory=sol if sol.solved else None, tour=tour,
+        render(args.png, scene, robot=make_robot(args.robot), tree=debug.get("tree"),
+               roadmap=rm, trajectory=sol if len(sol.states) else None,
+               tour=tour_paths(rm, sol.goal_order, scene), layers=args.layers,
                title=f"{scene.name}: {args.planner}, {args.robot}, "
                      f"{'solved' if sol.solved else sol.reason}")
     st = sol.stats
     stages = " ".join(f"{k[5:]}={st[k]:.3f}" for k in
                       ("time_sdf", "time_roadmap", "time_search", "time_verify") if k in st)
     warm = f" (cold run {cold:.2f} s)" if cold is not None else ""
+    warm += f", compile_s={compile_s:.2f}"
     if sol.solved:
         print(f"{scene.name} {args.planner} {args.robot} seed={args.seed}: solved, length "
               f"{sol.length:.1f} m, {len(sol.dt)} steps, {sol.runtime_s:.3f} s{warm} [{stages}]"
               f"{' -> ' + args.out if args.out else ''}{' ' + args.png if args.png else ''}")
         return 0
     print(f"{scene.name} {args.planner} {args.robot} seed={args.seed}: not solved "
-          f"({sol.reason}) after {sol.runtime_s:.2f} s [{stages}]")
+          f"({sol.reason}) after {sol.runtime_s:.2f} s{warm} [{stages}]")
     return 1
 
 

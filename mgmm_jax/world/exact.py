@@ -12,18 +12,18 @@ from __future__ import annotations
 import weakref
 
 import numpy as np
-import pymunk
 
 from mgmm_jax.robots.models import Robot, body_corners
 from mgmm_jax.world.scene import Scene, points_in_obstacles
-
-_IDENTITY = pymunk.Transform.identity()
 
 
 class ExactWorld:
     """A scene's obstacles in a pymunk space, for exact overlap queries."""
 
     def __init__(self, scene: Scene):
+        # pymunk (~0.1-0.3 s to import) loads with the first exact check, not with the package.
+        import pymunk
+
         self.scene = scene
         self.space = pymunk.Space()
         body = self.space.static_body
@@ -38,10 +38,12 @@ class ExactWorld:
 
     def rect_free(self, corners: np.ndarray) -> bool:
         """True if the rectangle (f64[4,2] corners) touches no obstacle."""
+        import pymunk
+
         shape = pymunk.Poly(None, [tuple(c) for c in corners])
         # A body-less shape has no bounding box until it is updated; without this the
         # space's spatial index would find nothing.
-        shape.update(_IDENTITY)
+        shape.update(pymunk.Transform.identity())
         return not self.space.shape_query(shape)
 
     def bodies_free(self, corners: np.ndarray) -> np.ndarray:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import ndimage
 
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
@@ -23,6 +22,8 @@ from mgmm_jax.world.sdf import SdfGrid
 
 def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
     """Indices of the goals that are certainly unreachable from the start (often empty)."""
+    from scipy import ndimage
+
     values = np.asarray(sdf.values)
     origin = np.asarray(sdf.origin, dtype=np.float64)
     h = float(sdf.cell)

@@ -26,6 +26,7 @@ has half the error at a fraction of the cost.
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 
@@ -116,15 +117,20 @@ def _tile_pairs(segs: np.ndarray, origin, cell: float, n_tiles_xy):
     return gy[near] * tx + gx[near], seg[near]
 
 
-@jax.jit
-def _tile_distances(tile_xy, segs, tile_id, cell, init):
-    """Min distance from every node of every tile to its paired segments.
+PAIR_CHUNK = 8192  # (tile, segment) pairs per kernel call: one compiled shape for every scene
+
+
+@functools.partial(jax.jit, donate_argnums=(4,))
+def _tile_sq_distances(tile_xy, segs, tile_id, cell, acc):
+    """Fold one chunk of (tile, segment) pairs into the per-node squared minimum distance.
 
     Args:
-        tile_xy: f32[P,2] world position of node (0, 0) of each pair's tile.
-        segs: f32[P,2,2] the pair's segment.
-        tile_id: i32[P] tile index; index n_tiles marks padding.
-        init: f32[n_tiles + 1, T*T] the starting values (BAND squared).
+        tile_xy: f32[C,2] world position of node (0, 0) of each pair's tile.
+        segs: f32[C,2,2] the pair's segment.
+        tile_id: i32[C] tile index; index n_tiles marks padding.
+        cell: f32[] node spacing.
+        acc: f32[n_tiles + 1, T*T] squared distances so far (BAND squared at first);
+            donated, so the update is in place.
 
     Returns:
         f32[n_tiles + 1, T*T].
@@ -137,9 +143,9 @@ def _tile_distances(tile_xy, segs, tile_id, cell, init):
     t = jnp.clip((px * d[:, 0, None, None] + py * d[:, 1, None, None]) / dd, 0.0, 1.0)
     qx = px - t * d[:, 0, None, None]
     qy = py - t * d[:, 1, None, None]
-    # Squared distances: the square root is taken once per node, not once per pair.
+    # Squared distances: the square root is taken once per node, on the host, at the end.
     e2 = (qx * qx + qy * qy).reshape(qx.shape[0], -1)
-    return jnp.sqrt(init.at[tile_id].min(e2))
+    return acc.at[tile_id].min(e2)
 
 
 def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
@@ -183,18 +189,22 @@ def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> np.nd
     n_tiles = tx * ty
     segs = _segments(scene)
     tile, seg = _tile_pairs(segs, origin, cell, (tx, ty))
-    # Pad the pair count to a bucket (4 per octave: at most 25 % padding) so that few
-    # shapes are ever compiled.
-    n = bucket_size(len(tile))
+    # The pairs go through the kernel in chunks of one fixed size: the pair count differs
+    # from scene to scene (20-50k on published scenes), and padding it to buckets compiled
+    # a new shape for about one scene in ten (0.5 s each).
+    n = max(-(-len(tile) // PAIR_CHUNK), 1) * PAIR_CHUNK
     tile_id = np.full(n, n_tiles, dtype=np.int32)
     tile_id[: len(tile)] = tile
     seg_arr = np.zeros((n, 2, 2), dtype=np.float32)
     seg_arr[: len(seg)] = segs[seg] - origin  # local coordinates keep float32 precise
     tile_xy = np.zeros((n, 2), dtype=np.float32)
     tile_xy[: len(tile)] = np.stack([tile % tx, tile // tx], axis=1) * (_TILE * cell)
-    init = jnp.full((n_tiles + 1, _TILE * _TILE), BAND * BAND, dtype=jnp.float32)
-    d = _tile_distances(tile_xy, seg_arr, tile_id, jnp.float32(cell), init)
-    dist = np.asarray(d[:n_tiles]).reshape(ty, tx, _TILE, _TILE).transpose(0, 2, 1, 3)
+    acc = jnp.asarray(np.full((n_tiles + 1, _TILE * _TILE), BAND * BAND, dtype=np.float32))
+    c = jnp.float32(cell)
+    for a in range(0, n, PAIR_CHUNK):
+        b = a + PAIR_CHUNK
+        acc = _tile_sq_distances(tile_xy[a:b], seg_arr[a:b], tile_id[a:b], c, acc)
+    dist = np.sqrt(np.asarray(acc)[:n_tiles]).reshape(ty, tx, _TILE, _TILE).transpose(0, 2, 1, 3)
     dist = dist.reshape(h, w)
     signed = np.where(_inside_polygons(scene, origin, cell, shape), -dist, dist)
     for cx, cy, r in scene.circles:
@@ -340,8 +350,7 @@ def _certify_kernel(sdf: SdfGrid, robot: Robot, states):
 def certify(sdf: SdfGrid, robot: Robot, states: np.ndarray):
     """Host wrapper of the certification: (bool[B], bool[B, NB]) for states f[B, dx]."""
     states = np.asarray(states, dtype=np.float32)
-    ok, body = _certify_kernel(sdf, robot, pad_pow2(states))
-    return np.asarray(ok)[: len(states)], np.asarray(body)[: len(states)]
+    return map_rows(lambda s: _certify_kernel(sdf, robot, s), states)
 
 
 def is_valid(scene: Scene, robot: Robot, states) -> np.ndarray:
@@ -383,7 +392,57 @@ def pad_pow2(x: np.ndarray, minimum: int = 64) -> np.ndarray:
     )
 
 
+# Row counts of the host batches the kernels see: a batch goes through in full chunks of the
+# largest bucket and one rest padded to the smallest bucket that holds it, so every batch size
+# maps to one of two compiled shapes per kernel (published scenes used to compile a new power
+# of two now and then: 0.4-0.5 s inside a run). Two buckets keep the warm-up short; the
+# padding costs at most one chunk per call (measured ~3 ms car, ~10 ms snake for 4096 rows of
+# certification on the 2-core VM), and 4096-row chunks run no slower per row than 16384.
+ROW_BUCKETS = (64, 4096)
+
+
+def row_chunks(n: int, buckets=ROW_BUCKETS) -> list[tuple[int, int, int]]:
+    """(start, stop, padded rows) pieces covering rows 0..n (one empty piece when n = 0)."""
+    top = buckets[-1]
+    out = [(a, a + top, top) for a in range(0, n - n % top, top)]
+    rest = n % top
+    if rest or not out:
+        out.append((n - rest, n, next(b for b in buckets if b >= rest)))
+    return out
+
+
+def pad_rows(x: np.ndarray, m: int) -> np.ndarray:
+    """x padded to m rows by repeating row 0 (a valid row keeps padded lanes cheap)."""
+    n = len(x)
+    if n == m:
+        return x
+    if n == 0:
+        return np.zeros((m, *x.shape[1:]), x.dtype)
+    return np.concatenate([x, np.repeat(x[:1], m - n, axis=0)])
+
+
+def map_rows(fn, *arrays, buckets=ROW_BUCKETS):
+    """`fn` over the leading axis of `arrays` in bucket-shaped pieces (`row_chunks`).
+
+    Args:
+        fn: a row-wise (jitted) function of the arrays; it returns an array or a tuple of
+            arrays whose leading axis is the row axis.
+        arrays: host arrays with the same number of rows n.
+
+    Returns:
+        fn's outputs for the n rows, as numpy arrays, padding removed.
+    """
+    n = len(arrays[0])
+    pieces = []
+    for a, b, m in row_chunks(n, buckets):
+        out = fn(*(pad_rows(x[a:b], m) for x in arrays))
+        pieces.append(jax.tree_util.tree_map(lambda y, k=b - a: np.asarray(y)[:k], out))
+    if len(pieces) == 1:
+        return pieces[0]
+    return jax.tree_util.tree_map(lambda *ys: np.concatenate(ys), *pieces)
+
+
 def certified_valid(sdf: SdfGrid, robot: Robot, states: np.ndarray) -> np.ndarray:
-    """`valid_kernel` on a host batch f[B, dx], padded to a shape bucket: bool[B]."""
+    """`valid_kernel` on a host batch f[B, dx], in row buckets: bool[B]."""
     states = np.asarray(states, dtype=np.float32)
-    return np.asarray(_valid_jit(sdf, robot, pad_pow2(states)))[: len(states)]
+    return map_rows(lambda s: _valid_jit(sdf, robot, s), states)
