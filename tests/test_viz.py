@@ -1,15 +1,20 @@
-"""Tests of mgmm_jax.viz: PNGs are written atomically, valid, sized and show the scene."""
+"""Tests of mgmm_jax.viz: PNGs are written atomically, valid, sized and show the scene; big
+trees are thinned; layers, legend and tour paths."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
 import threading
 import types
 
+import matplotlib.figure
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
 from mgmm_jax import viz
+from mgmm_jax.errors import MgmmError
 from mgmm_jax.robots.models import make_robot
 from mgmm_jax.world.scene import Box, Circle, Polygon, Scene
 
@@ -118,7 +123,7 @@ def test_failed_render_leaves_no_temp_file(tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(viz.Figure, "savefig", boom)
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         viz.render(tmp_path / "a.png", scene, dpi=20)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
@@ -163,3 +168,162 @@ def test_render_in_threads(tmp_path):
     assert errors == []
     for k in range(4):
         assert mpimg.imread(tmp_path / f"t{k}.png").shape[:2] == (240, 240)
+
+
+# --------------------------------------------------------------------------- thinning
+
+
+def test_thin_segments_merges_subpixel_chains_and_repeats():
+    # A straight chain of 1000 steps of 0.01 m (a tenth of a pixel) over 10 m: it crosses 100
+    # pixels, so 100 pixel-to-pixel segments remain (none is lost, none is sub-pixel).
+    x = 0.005 + np.arange(1001) * 0.01
+    pts = np.column_stack([x, np.full_like(x, 0.05)])
+    segs = np.stack([pts[:-1], pts[1:]], axis=1)
+    out = viz.thin_segments(segs, pixel=0.1)
+    assert len(out) == 100
+    np.testing.assert_allclose(out[[0, -1]].reshape(-1, 2)[[0, -1], 0], [0.05, 10.05])
+    np.testing.assert_allclose(out[:, 0, 1], 0.05)
+    assert np.all(np.abs(out[:, 1, 0] - out[:, 0, 0]) > 0.09)
+    # Repeats, either direction, are one segment; a segment inside one pixel is dropped.
+    seg = np.array([[[0.05, 0.05], [0.95, 0.05]]])
+    twice = np.concatenate([seg, seg[:, ::-1], [[[0.31, 0.31], [0.32, 0.33]]]])
+    assert len(viz.thin_segments(twice, pixel=0.1)) == 1
+    assert viz.thin_segments(np.zeros((0, 2, 2)), pixel=0.1).shape == (0, 2, 2)
+
+
+def test_thin_segments_is_bounded_and_deterministic():
+    rng = np.random.default_rng(3)
+    segs = rng.uniform(0, 50, (50_000, 2, 2))
+    out = viz.thin_segments(segs, pixel=0.05, max_segments=1000)
+    assert 0 < len(out) <= 1000
+    np.testing.assert_array_equal(out, viz.thin_segments(segs, pixel=0.05, max_segments=1000))
+    # Snapped to pixel centres: within half a pixel (each axis) of an input endpoint.
+    ends = segs.reshape(-1, 2)
+    d = np.abs(out[:5].reshape(-1, 1, 2) - ends[None]).max(axis=2).min(axis=1)
+    assert np.all(d <= 0.025 + 1e-12)
+
+
+def test_join_segments_makes_polylines():
+    segs = np.array([[[0, 0], [1, 0]], [[1, 0], [1, 1]], [[5, 5], [6, 5]]], dtype=float)
+    lines = viz.join_segments(segs)
+    assert [len(line) for line in lines] == [3, 2]
+    np.testing.assert_array_equal(lines[0], [[0, 0], [1, 0], [1, 1]])
+
+
+def _big_tree(n=600_000, k=40, seed=0):
+    """A synthetic DROMOS-like tree: chains of k short steps from random earlier nodes."""
+    rng = np.random.default_rng(seed)
+    chains = n // k
+    parent = np.empty(n, dtype=np.int64)
+    parent[0] = -1
+    ids = np.arange(1, n).reshape(-1)
+    first = ids[(ids - 1) % k == 0]
+    parent[1:] = ids - 1
+    parent[first] = (rng.random(len(first)) * first).astype(np.int64)
+    heads = rng.uniform(0, 2 * np.pi, chains + 1)[(np.arange(n) - 1) // k + 1]
+    heads += np.cumsum(rng.normal(0, 0.15, n))
+    starts = rng.uniform(1, 19, (chains + 1, 2))[(np.arange(n) - 1) // k + 1]
+    steps = 0.3 * np.column_stack([np.cos(heads), np.sin(heads)])
+    within = (np.arange(n) - 1) % k
+    xy = starts + steps * within[:, None]
+    states = np.zeros((n, 5), dtype=np.float32)
+    states[:, :2] = np.clip(xy, 0, 20)
+    return states, parent
+
+
+def test_600k_node_tree_is_drawn_thinned(tmp_path):
+    """The 600k-node case: one LineCollection, at most DEFAULT_MAX_SEGMENTS segments
+    (timing lives in the report, not in this test)."""
+    scene = _scene()
+    states, parent = _big_tree()
+    fig, counts = viz.figure(scene, tree=(states, parent), size_in=10, dpi=100)
+    assert 0 < counts["tree"] <= viz.DEFAULT_MAX_SEGMENTS
+    ax = fig.axes[0]
+    from matplotlib.collections import LineCollection
+
+    trees = [c for c in ax.collections if isinstance(c, LineCollection)]
+    assert len(trees) == 1
+    n_seg = sum(len(p.vertices) - 1 for p in trees[0].get_paths())
+    assert n_seg == counts["tree"]
+    out = viz.render(tmp_path / "big.png", scene, tree=(states, parent), dpi=40,
+                     max_segments=5000)
+    assert mpimg.imread(out).shape[:2] == (320, 320)
+
+
+# --------------------------------------------------------------------------- layers, legend, tour
+
+
+def _legend_texts(fig):
+    return [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+
+
+def test_layers_pick_what_is_drawn_and_the_legend_says_so():
+    scene, robot = _scene(), make_robot("car")
+    everything = _layers(robot)
+    fig, counts = viz.figure(scene, robot, **everything)
+    texts = _legend_texts(fig)
+    assert counts["tree"] > 0 and counts["roadmap"] > 0
+    for word in ("obstacle", "goal", "start", "search tree", "roadmap", "tour", "trajectory"):
+        assert any(word in t for t in texts), (word, texts)
+    fig, counts = viz.figure(scene, robot, layers="trajectory, tour", **everything)
+    texts = _legend_texts(fig)
+    assert counts == {"tree": 0, "roadmap": 0}
+    assert "search tree" not in texts and "roadmap" not in texts
+    assert any("trajectory" in t for t in texts)
+    fig, _ = viz.figure(scene, robot, layers=["tree"], legend=False, **everything)
+    assert fig.axes[0].get_legend() is None
+    assert viz.parse_layers(None) == viz.LAYERS
+    assert viz.parse_layers("trajectory,tree") == ("tree", "trajectory")
+    with pytest.raises(MgmmError, match="unknown layer 'trees'.*tree, roadmap, tour"):
+        viz.parse_layers("trees")
+
+
+def test_tour_follows_the_roadmap_paths():
+    scene = _scene()
+    # A roadmap whose path from the start (vertex 0) to goal 0 (vertex 3) bends via 1 and 2.
+    xy = np.array([[3.0, 3.0], [1.0, 6.0], [1.0, 10.0], [3.0, 10.0], [10.0, 17.0],
+                   [18.0, 2.0]])
+    rm = types.SimpleNamespace(
+        xy=xy, start_vertex=0, goal_vertex=np.array([3, 4, 5]),
+        path=lambda v, g: {(0, 0): [0, 1, 2, 3], (3, 2): [3, 5], (5, 1): [5, 4]}[(v, g)])
+    legs = viz.tour_paths(rm, [0, 2, 1], scene)
+    assert [len(leg) for leg in legs] == [4, 2, 2]
+    np.testing.assert_array_equal(legs[0], xy[[0, 1, 2, 3]])
+    straight = viz.tour_paths(None, [1], scene)
+    np.testing.assert_array_equal(straight[0], [[3.0, 3.0], [10.0, 17.0]])
+    assert viz.tour_paths(rm, [], scene) == []
+    _, ax = viz.make_figure(scene)
+    viz.draw_tour(ax, legs)
+    drawn = [line for line in ax.get_lines() if line.get_linestyle() == "--"]
+    assert [len(line.get_xdata()) for line in drawn] == [4, 2, 2]
+
+
+def test_render_takes_the_planner_debug_objects(tmp_path):
+    from mgmm_jax.planning.tree import MotionTree
+
+    scene, robot = _scene(), make_robot("car")
+    tree = MotionTree(np.array([3.0, 3.0, 0, 0, 0]))
+    chain = np.linspace([3.0, 3.0, 0, 0, 0], [9.0, 3.0, 0, 0, 0], 11)[None]
+    tree.add_chains(np.array([0]), chain, np.zeros((1, 10, 2)), np.full((1, 10), 0.2),
+                    np.array([10]), np.zeros((1, 10), dtype=np.int64))
+    rm = types.SimpleNamespace(xy=np.array([[3.0, 3.0], [9.0, 3.0]]), edges=np.array([[0, 1]]))
+    _, counts = viz.figure(scene, robot, tree=tree, roadmap=rm)
+    assert counts["tree"] > 0 and counts["roadmap"] == 1
+
+
+def test_matplotlib_is_imported_lazily():
+    code = "import sys, mgmm_jax.viz; print('matplotlib' in sys.modules)"
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "False"
+
+
+def test_plan_cli_refuses_an_unknown_layer(capsys):
+    import importlib
+
+    plan_cli = importlib.import_module("mgmm_jax.plan")  # mgmm_jax.plan is also the function
+
+    assert plan_cli.main(["--layers", "tree,shelves", "--png", "x.png", "--all-cores"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--layers: unknown layer 'shelves'" in err
