@@ -39,3 +39,22 @@ def example_scenes():
 @pytest.fixture(scope="session")
 def maze_scene(example_scenes):
     return example_scenes["maze-9-001"]
+
+
+WARM_SCENE = EXAMPLES / "random-4-000.json"
+
+
+@pytest.fixture(scope="session")
+def warm_plan():
+    """`warm_plan(planner, robot)`: a solution of random-4-000 (seed 0, 20 s limit), planned
+    once per (planner, robot) in the session. Tests that count successes call it first, so
+    that the kernels' compilation (seconds, cold) is never inside a measured run."""
+    cache = {}
+
+    def get(planner: str = "dromos", robot: str = "car"):
+        if (planner, robot) not in cache:
+            cache[planner, robot] = mg.plan(mg.load_scene(WARM_SCENE), robot=robot,
+                                            planner=planner, seed=0, time_limit=20.0)
+        return cache[planner, robot]
+
+    return get
