@@ -8,25 +8,27 @@ picture is drawn.
 Typical use, with the debug objects of a plan::
 
     sol, debug = mg.plan(scene, "car", "dromos", return_debug=True)
-    viz.render("out.png", scene, robot, tree=debug["tree"], roadmap=debug.get("roadmap"),
+    viz.render("out.png", scene, robot, tree=debug.get("tree"), roadmap=debug.get("roadmap"),
                trajectory=sol, tour=viz.tour_paths(debug.get("roadmap"), sol.goal_order, scene))
 
-`plan(..., return_debug=True)` returns `(solution, debug)` where `debug` is a dict:
+`plan(..., return_debug=True)` returns `(solution, debug)` where `debug` is a dict (empty
+when `plan` stopped before searching, e.g. at a goal it proved unreachable):
 
-* ``debug["tree"]``: the motion tree, a `mgmm_jax.planning.tree.MotionTree` (both planners;
-  for SequentialRRT the tree of its last leg). Its first ``tree.size`` rows are live:
+* ``debug["tree"]``: the motion tree, a `mgmm_jax.planning.tree.MotionTree` (for
+  SequentialRRT the tree of its last leg). Its first ``tree.size`` rows are live:
   ``states`` f32[N, dx], ``parent`` i32[N] (-1 at the root), ``control`` f32[N, 2] and
   ``dt`` f32[N] of the step into each node, ``reached`` i64[N] the bitmask of goals reached
-  on the way from the root. May be None when a planner stopped before growing one.
-* ``debug["roadmap"]`` (DROMOS only): a `mgmm_jax.planning.roadmap.Roadmap`: ``xy``
-  f64[V, 2] vertices, ``edges`` i64[E, 2], ``goal_vertex`` i64[G], ``start_vertex``,
-  ``dist`` f64[G, V] roadmap cost to each goal and ``path(vertex, goal)``, the vertices of
-  the shortest roadmap path from a vertex to a goal.
+  on the way from the root (bit g = goal g).
+* ``debug["roadmap"]``: the `mgmm_jax.planning.roadmap.Roadmap` both planners build:
+  ``xy`` f64[V, 2] vertices, ``edges`` i64[E, 2], ``goal_vertex`` i64[G],
+  ``start_vertex``, ``dist`` f64[G, V] roadmap cost to each goal and
+  ``path(vertex, goal)``, the vertices of the shortest roadmap path from a vertex to a goal.
 
 `render` accepts those objects directly (or plain arrays). Big trees and roadmaps are drawn
 as one `LineCollection` thinned to what the picture can show (`thin_segments`): endpoints
 snapped to the pixel grid, segments within one pixel dropped, repeats removed, and at most
-`max_segments` kept. A 600k-node tree then draws in well under 2 s.
+`max_segments` kept, consecutive ones joined into polylines. A 600k-node tree draws in
+1-2 s on the 2-core development machine (it took 14 s as 600k separate segments).
 
 Layers (the `layers` argument, a comma string or a list): ``tree``, ``roadmap``, ``tour``,
 ``trajectory``; the scene itself (bounds, obstacles, goals, start) is always drawn. A legend
@@ -341,7 +343,7 @@ def tour_paths(roadmap, goal_order, scene) -> list[np.ndarray]:
     """The guide's tour as polylines: the roadmap's shortest path between consecutive stops.
 
     The first leg runs from the start vertex to goal ``goal_order[0]``, each next one from
-    the previous goal's vertex. Without a roadmap (SequentialRRT) the legs are straight.
+    the previous goal's vertex. Without a roadmap (None) the legs are straight lines.
 
     Args:
         roadmap: a `Roadmap` (`debug["roadmap"]`) or None.
