@@ -16,6 +16,7 @@ import dataclasses
 import io
 import json
 import re
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -135,7 +136,7 @@ class EnvExperiences:
                            method=z["method"])
         except MgmmError:
             raise
-        except (OSError, ValueError, KeyError, EOFError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             raise MgmmError(f"{path}: not a readable experience shard ({exc})") from None
 
 

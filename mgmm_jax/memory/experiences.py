@@ -90,10 +90,9 @@ class ExperienceConfig:
         steps: control steps per rollout iteration (one kernel call).
         max_iters: rollout iterations at most (x steps x dt = seconds of driving).
         stall_iters: a pair whose progress has not grown for this many iterations (or
-            that made no step at all) is stuck: it is rewound `rewind` control steps, backs
-            up toward the path point `back` m behind its progress for one iteration and
-            goes on with targets perturbed within `retry_noise` m; after `retries` of
-            these it is left to the fallback search.
+            that made no step at all) is stuck: it is rewound `rewind` control steps and
+            goes on in the other driving direction with targets perturbed within
+            `retry_noise` m; after `retries` of these it is left to the fallback search.
         steer: the rollout's steering kernel (no random reversing; slow near obstacles;
             `arrive` below the goal square's half side, so a car aimed at b's centre
             always enters the square before it stops).
@@ -110,7 +109,6 @@ class ExperienceConfig:
     stall_iters: int = 6
     retries: int = 4
     rewind: int = 15
-    back: float = 2.0
     retry_noise: float = 1.0
     margin: float = 0.02
     steer: SteerConfig = SteerConfig(arrive=0.5, slow_clearance=0.2, jitter=0.05, reverse=0.0)
@@ -212,7 +210,7 @@ def _resample(xy: np.ndarray, spacing: float) -> np.ndarray:
 
 
 def _bucket(n: int) -> int:
-    """Padded batch of n pairs: a power of two >= 16 (few kernel shapes)."""
+    """Padded batch of n pairs: a power of two >= 16 (12, 72, 240 pairs: 16, 128, 256)."""
     return max(16, 1 << max(n - 1, 0).bit_length())
 
 
@@ -301,10 +299,10 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
             rng: np.random.Generator | None = None):
     """Drive every pair's car along its path in one kernel call per iteration.
 
-    A car that stops short (the path is narrower for its swept body than the roadmap's disc
-    check saw, or it came in too fast) is rewound `rewind` steps, backs up toward the path
-    `back` metres behind its progress for one iteration, and goes on toward a target
-    perturbed within `retry_noise` m; after `retries` of these it gives up.
+    A car that gets stuck (a hairpin it cannot take forward, a gap it came at too fast) is
+    rewound `rewind` steps and goes on in the other driving direction (the rear leads: a
+    car that cannot turn into a gap forward often backs into it), toward targets perturbed
+    within `retry_noise` m; after `retries` of these it gives up.
 
     Args:
         starts: f64[M,dx] start states (valid, at rest).
@@ -325,7 +323,6 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
                        for p in pts])  # [M, N, 2]
     ahead = int(round(cfg.lookahead / cfg.spacing))
     win = int(round(cfg.window / cfg.spacing))
-    back = int(round(cfg.back / cfg.spacing))
     goals = jnp.asarray(pad_goals(squares))
     robot_dev = robot.to_device()
     state = np.asarray(starts, np.float64).copy()
@@ -333,7 +330,7 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
     best = np.zeros(m, np.int64)
     since = np.zeros(m, np.int64)
     retries = np.zeros(m, np.int64)
-    backing = np.zeros(m, bool)  # the next iteration backs up
+    sign = np.ones(m, np.float32)  # driving direction: +1 forward, -1 backward
     noisy = np.zeros(m, bool)  # targets perturbed (after a retry)
     active = np.ones(m, bool)
     arrived = np.zeros(m, bool)
@@ -350,27 +347,24 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
         cand = np.minimum(progress[idx, None] + np.arange(win + 1)[None, :], n_pts[idx, None] - 1)
         d = np.linalg.norm(padded[idx[:, None], cand] - state[idx, None, :2], axis=-1)
         progress[idx] = cand[np.arange(len(idx)), d.argmin(axis=1)]
-        back_now = backing[idx]
-        at = np.where(back_now, np.maximum(progress[idx] - back, 0),
-                      np.minimum(progress[idx] + ahead, n_pts[idx] - 1))
+        at = np.minimum(progress[idx] + ahead, n_pts[idx] - 1)
         tgt = padded[idx, at]
-        shake = noisy[idx] & ~back_now & (at < n_pts[idx] - 1)
+        shake = noisy[idx] & (at < n_pts[idx] - 1)
         if shake.any():
             r = cfg.retry_noise * np.sqrt(rng.random(int(shake.sum())))
             a = rng.uniform(0.0, 2.0 * np.pi, len(r))
             tgt[shake] += np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
-        b = _bucket(len(idx))
+        b = _bucket(m)  # one shape for the whole rollout: one compile per process and cell
         st = np.zeros((b, robot.dx), np.float32)
         tg = np.zeros((b, 2), np.float32)
         sg = np.ones(b, np.float32)
         st[: len(idx)], tg[: len(idx)] = state[idx], tgt
-        sg[: len(idx)] = np.where(back_now, -1.0, 1.0)
+        sg[: len(idx)] = sign[idx]
         st[len(idx):], tg[len(idx):] = st[0], tg[0]
         out = steer_iteration(sdf, robot_dev, st, tg, key, np.uint32(it), cfg.steer, cfg.steps,
                               goals, sg)
         states, controls, dts, steps, _, hits = jax.device_get(out)
         steps = steps[: len(idx)]
-        backing[idx] = False
         for j, p in enumerate(idx.tolist()):
             n = int(steps[j])
             inside = np.flatnonzero((hits[j, :n] & bit[p]) != 0)
@@ -385,8 +379,8 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
         grew = progress[idx] > best[idx]
         best[idx] = np.maximum(best[idx], progress[idx])
         at_end = (progress[idx] >= n_pts[idx] - 1) & (steps > 0)
-        since[idx] = np.where(grew | at_end | back_now, 0, since[idx] + 1)
-        stuck = idx[((steps == 0) & ~back_now) | (since[idx] >= cfg.stall_iters)]
+        since[idx] = np.where(grew | at_end, 0, since[idx] + 1)
+        stuck = idx[(steps == 0) | (since[idx] >= cfg.stall_iters)]
         stuck = stuck[active[stuck]]
         for p in stuck.tolist():
             if retries[p] >= cfg.retries:
@@ -396,8 +390,10 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
             keep = max(len(traj_u[p]) - cfg.rewind, 0)
             traj_s[p], traj_u[p], traj_dt[p] = traj_s[p][:keep], traj_u[p][:keep], traj_dt[p][:keep]
             state[p] = traj_s[p][-1] if keep else starts[p]
-            backing[p], noisy[p], since[p] = True, True, 0
-            best[p] = progress[p] = max(progress[p] - back, 0)
+            sign[p], noisy[p], since[p] = -sign[p], True, 0
+            # Progress goes back with the car (the nearest path point behind it).
+            back = np.linalg.norm(padded[p, : progress[p] + 1] - state[p, :2], axis=1)
+            best[p] = progress[p] = int(back.argmin())
     trajs = []
     for p in range(m):
         s = np.concatenate([np.asarray(starts[p], np.float64)[None], traj_s[p].astype(np.float64)])
@@ -457,6 +453,20 @@ def check_trajectories(scene: Scene, sdf: SdfGrid, robot: Robot, trajs: list, st
     return ok
 
 
+_WARM: set = set()
+
+
+def _warm_search(robot: Robot) -> None:
+    """Compile the grouped search's kernels once per process, before the first fallback:
+    its time limit would otherwise go to compiling, and the pair would fail or not with the
+    machine's load (the same seed must give the same experiences)."""
+    if robot.name not in _WARM:
+        from mgmm_jax.warmup import warm_kernels
+
+        warm_kernels(robot, planners=("dromos",))
+        _WARM.add(robot.name)
+
+
 def _fallback(scene: Scene, sdf: SdfGrid, robot: Robot, rm: Roadmap, squares, a: int, b: int,
               start, seed: int, cfg: ExperienceConfig):
     """The grouped search from `start` (at point a) to point b's square, guided by the
@@ -476,7 +486,7 @@ def _fallback(scene: Scene, sdf: SdfGrid, robot: Robot, rm: Roadmap, squares, a:
 
 
 def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str | Robot = "car",
-                    cfg: ExperienceConfig = ExperienceConfig()) -> EnvExperiences:
+                    cfg: ExperienceConfig = ExperienceConfig(), return_trajectories: bool = False):
     """Every ordered pair's trajectory in one environment (the per-task function).
 
     Args:
@@ -486,9 +496,13 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
         seed: seeds the roadmap, the rollout's jitter and the fallback searches.
         robot: "car" (the memories are made with the car) or a Robot.
         cfg: settings.
+        return_trajectories: also return, per pair, the full trajectory (states f64[T+1,dx],
+            controls f64[T,2], dt f64[T]) or None, the start states f64[K,dx] and b's goal
+            squares f64[K,4] (for checks with `solution.verify`).
 
     Returns:
-        EnvExperiences with `method` u8[K]: METHOD_ROLLOUT, METHOD_SEARCH or METHOD_FAILED.
+        EnvExperiences with `method` u8[K]: METHOD_ROLLOUT, METHOD_SEARCH or METHOD_FAILED
+        (and the trajectories, see above).
     """
     t0 = time.perf_counter()
     points = cell_points(cell)
@@ -525,6 +539,7 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
     for i in np.flatnonzero(method == METHOD_FAILED).tolist():
         if not np.all(np.isfinite(starts[i])):
             continue
+        _warm_search(robot)
         a, b = (int(x) for x in pairs[i])
         got = _fallback(scene, sdf, robot, rm, squares, a, b, starts[i],
                         int(rng.integers(2**31)), cfg)
@@ -534,15 +549,19 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
     ok = method != METHOD_FAILED
     length = np.array([path_length(t[0]) if t is not None else np.nan for t in trajs])
     paths = tuple(t[0][:, :2].copy() if t is not None else np.zeros((0, 2)) for t in trajs)
-    return EnvExperiences(cell=cell, index=int(index), scene=scene, points=points, ok=ok,
-                          length=length, paths=paths, reference=ref.astype(np.float64),
-                          seconds=time.perf_counter() - t0, method=method)
+    ex = EnvExperiences(cell=cell, index=int(index), scene=scene, points=points, ok=ok,
+                        length=length, paths=paths, reference=ref.astype(np.float64),
+                        seconds=time.perf_counter() - t0, method=method)
+    if return_trajectories:
+        return ex, trajs, starts, squares[pairs[:, 1]]
+    return ex
 
 
 # --------------------------------------------------------------------------- many environments
 
 
-def _shard_ok(folder, index: int, cell: str) -> bool:
+def _shard_ok(folder, index: int, cell: str, scene: Scene) -> bool:
+    """A shard of this cell, index and scene exists and loads (else it is (re)made)."""
     path = shard_path(folder, index)
     if not path.is_file():
         return False
@@ -550,7 +569,7 @@ def _shard_ok(folder, index: int, cell: str) -> bool:
         ex = EnvExperiences.load(path)
     except MgmmError:
         return False
-    return ex.cell == cell and ex.index == index
+    return ex.cell == cell and ex.index == index and ex.scene.name == scene.name
 
 
 def _task(task: tuple) -> dict:
@@ -568,7 +587,7 @@ def _task(task: tuple) -> dict:
 def make_experiences(cell: str, out_dir, scenes=None, n_envs: int = 100, seed: int = 0,
                      executor: str = "process", workers: int | None = None,
                      ray_address: str | None = None, progress: bool = True,
-                     time_limit: float | None = None,
+                     time_limit: float | None = None, pin: bool = True,
                      cfg: ExperienceConfig = ExperienceConfig()) -> list[EnvExperiences]:
     """Make (or resume) a cell's experience shards in `out_dir` and return them all.
 
@@ -580,9 +599,10 @@ def make_experiences(cell: str, out_dir, scenes=None, n_envs: int = 100, seed: i
             number), a list of Scenes, or None: `make_family` samples (`scene_seeds`).
         n_envs: environments.
         seed: seeds the generated scenes and every environment's planning.
-        executor, workers, ray_address, progress: see `mgmm_jax.executor.map_tasks`
-            ("serial" runs in this process).
-        time_limit: seconds per environment task (None: no limit).
+        executor, workers, ray_address, progress, pin: see `mgmm_jax.executor.map_tasks`
+            (workers=1 runs in this process).
+        time_limit: seconds per environment task (None: no limit; not enforced with
+            workers=1).
         cfg: settings.
 
     Raises:
@@ -600,26 +620,17 @@ def make_experiences(cell: str, out_dir, scenes=None, n_envs: int = 100, seed: i
         envs = list(scenes)[:n_envs]
         for s in envs:
             check_points(s, cell)
-    todo = [i for i in range(len(envs)) if not _shard_ok(out, i, cell)]
+    todo = [i for i in range(len(envs)) if not _shard_ok(out, i, cell, envs[i])]
     tasks = [(cell, i, json.dumps(envs[i].to_json()), int(seed), str(out), cfg) for i in todo]
     errors = []
     if tasks:
-        if executor == "serial":
-            it = tasks
-            if progress:
-                from tqdm import tqdm
+        from mgmm_jax.executor import map_tasks
 
-                it = tqdm(tasks, desc=f"experiences {cell}", unit="env")
-            for t in it:
-                _task(t)
-        else:
-            from mgmm_jax.executor import map_tasks
-
-            for res in map_tasks(_task, tasks, executor=executor, workers=workers,
-                                 timeout_s=time_limit, ray_address=ray_address,
-                                 progress=progress, desc=f"experiences {cell}"):
-                if not res.ok:
-                    errors.append(f"env {todo[res.index]}: {res.error}")
+        for res in map_tasks(_task, tasks, executor=executor, workers=workers,
+                             timeout_s=time_limit, ray_address=ray_address, progress=progress,
+                             desc=f"experiences {cell}", pin=pin):
+            if not res.ok:
+                errors.append(f"env {todo[res.index]}: {res.error}")
     if errors:
         raise MgmmError(f"experiences {cell}: {len(errors)} environment(s) failed: "
                         + "; ".join(errors[:3]))

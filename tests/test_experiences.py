@@ -1,0 +1,129 @@
+"""Experiences: every kept path is a referee-valid a -> b trajectory, shards round-trip and
+resume, the same seed gives the same experiences."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mgmm_jax.errors import MgmmError
+from mgmm_jax.memory.dataset import EnvExperiences, cell_pairs, cell_points, shard_path
+from mgmm_jax.memory.experiences import (
+    METHOD_FAILED, METHOD_ROLLOUT, check_points, env_experiences, folder_scenes,
+    generated_scenes, make_experiences, scene_seeds)
+from mgmm_jax.planning.solution import Solution, path_length, verify
+from mgmm_jax.robots.models import make_robot
+from mgmm_jax.world.scene import Scene, load_scene, save_scene
+
+EXAMPLES = Path(__file__).parents[1] / "mgmm_jax" / "data" / "examples"
+CELL = "random-4"
+
+
+@pytest.fixture(scope="module")
+def generated():
+    scene = generated_scenes(CELL, 1, seed=0)[0]
+    return scene, env_experiences(CELL, 0, scene, seed=0, return_trajectories=True)
+
+
+@pytest.fixture(scope="module")
+def example():
+    scene = load_scene(EXAMPLES / "random-4-000.json")
+    return scene, env_experiences(CELL, 0, scene, seed=1, return_trajectories=True)
+
+
+def _one_goal(scene: Scene, start, square) -> Scene:
+    return Scene(name="pair", bounds=scene.bounds, obstacles=scene.obstacles,
+                 goals=np.asarray(square, np.float64)[None], start=np.asarray(start[:5]),
+                 family=scene.family)
+
+
+@pytest.mark.parametrize("which", ["generated", "example"])
+def test_paths_are_referee_valid(which, request):
+    scene, (ex, trajs, starts, squares) = request.getfixturevalue(which)
+    points = cell_points(CELL)
+    pairs = cell_pairs(4)
+    robot = make_robot("car")
+    assert ex.ok.mean() >= 0.75  # the rollout and the fallback solve nearly every pair
+    assert (ex.method[ex.ok] != METHOD_FAILED).all() and (ex.method[~ex.ok] == METHOD_FAILED).all()
+    for k in range(len(pairs)):
+        a, b = pairs[k]
+        if not ex.ok[k]:
+            assert trajs[k] is None and len(ex.paths[k]) == 0 and np.isnan(ex.length[k])
+            continue
+        s, u, dt = trajs[k]
+        path = ex.paths[k]
+        np.testing.assert_allclose(path[0], points[a], atol=1e-6)  # starts at a, at rest
+        assert s[0, 4] == 0.0
+        assert np.all(np.abs(path[-1] - points[b]) <= squares[k, 2:])  # ends in b's square
+        np.testing.assert_array_equal(path, s[:, :2])
+        assert ex.length[k] == pytest.approx(path_length(s))
+        assert ex.length[k] >= np.linalg.norm(points[b] - points[a]) - 1.5
+        # The referee, exact geometry for every sub-step (no grid certificate).
+        sol = Solution("pair", "experience", "car", True, s, u, dt, [0], [len(s) - 1],
+                       path_length(s), 0.0)
+        res = verify(_one_goal(scene, starts[k], squares[k]), sol, robot, exact_only=True)
+        assert res.ok, (k, res.reason)
+
+
+def test_no_long_detours(generated, example):
+    for _, (ex, *_rest) in (generated, example):
+        ratio = ex.length[ex.ok] / ex.reference[ex.ok]
+        assert np.all(np.isfinite(ex.reference))
+        assert np.median(ratio) < 1.1 and ratio.max() < 2.0
+        assert (ex.method == METHOD_ROLLOUT).mean() >= 0.5
+
+
+def test_points_checked():
+    scene = load_scene(EXAMPLES / "random-4-000.json")
+    check_points(scene, CELL)
+    with pytest.raises(MgmmError, match="random-4-000.*maze-4"):
+        check_points(scene, "maze-4")
+    with pytest.raises(MgmmError, match="random-4-000"):
+        env_experiences("random-9", 0, scene, seed=0)
+
+
+def test_folder_scenes(tmp_path):
+    scenes = generated_scenes(CELL, 3, seed=0)
+    for i, s in zip((7, 2, 11), scenes):
+        d = s.to_json()
+        d["name"] = f"{CELL}-{i:03d}"
+        (tmp_path / CELL).mkdir(exist_ok=True)
+        (tmp_path / CELL / f"{CELL}-{i:03d}.json").write_text(json.dumps(d))
+    other = load_scene(EXAMPLES / "maze-9-001.json")
+    (tmp_path / "maze-9").mkdir()
+    save_scene(other, tmp_path / "maze-9" / "maze-9-001.json")
+    got = folder_scenes(tmp_path, CELL, 2)
+    assert [s.name for s in got] == [f"{CELL}-002", f"{CELL}-007"]
+    bad = scenes[0].to_json()
+    bad["name"] = f"{CELL}-000"
+    bad["start"]["state"] = [20.0, 20.0, 0.0, 0.0, 0.0]
+    (tmp_path / CELL / f"{CELL}-000.json").write_text(json.dumps(bad))
+    with pytest.raises(MgmmError, match=f"{CELL}-000"):
+        folder_scenes(tmp_path, CELL, 2)
+
+
+def test_make_resume_and_determinism(tmp_path, generated):
+    _, (ex0, *_rest) = generated
+    out = tmp_path / "shards"
+    got = make_experiences(CELL, out, n_envs=2, seed=0, workers=1, progress=False, pin=False)
+    assert [e.index for e in got] == [0, 1]
+    assert got[0].scene.name == f"{CELL}-gen-{scene_seeds(0, 2)[0]:05d}"
+    # Determinism: the shard equals the in-memory result of the same seed and scene.
+    for name in ("ok", "length", "reference", "method"):
+        np.testing.assert_array_equal(getattr(got[0], name), getattr(ex0, name))
+    for p, q in zip(got[0].paths, ex0.paths):
+        np.testing.assert_array_equal(p, q)
+    # Round trip of a shard.
+    again = EnvExperiences.load(shard_path(out, 1))
+    np.testing.assert_array_equal(again.length, got[1].length)
+    # Resume: a done shard is skipped, a corrupt one remade.
+    done = shard_path(out, 0).stat().st_mtime_ns
+    shard_path(out, 1).write_bytes(shard_path(out, 1).read_bytes()[:100])
+    got2 = make_experiences(CELL, out, n_envs=2, seed=0, workers=1, progress=False, pin=False)
+    assert shard_path(out, 0).stat().st_mtime_ns == done
+    np.testing.assert_array_equal(got2[1].length, got[1].length)
+    for p, q in zip(got2[1].paths, got[1].paths):
+        np.testing.assert_array_equal(p, q)
