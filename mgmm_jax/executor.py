@@ -36,13 +36,19 @@ Executors:
   its machine holds (a lock file per core), or runs unpinned when every core is taken.
 
 Why our own pool rather than `concurrent.futures.ProcessPoolExecutor` (issue 11 asked to
-measure): the standard pool cannot kill one hung task (`Future.cancel` does nothing once a
-task runs; the only way out is to terminate the whole pool and lose every task in flight),
-it turns one dead worker into `BrokenProcessPool` for every pending task, and it cannot pin
-a worker before the worker's first import (its `initializer` runs after the worker has
-unpickled the call, i.e. imported `mgmm_jax` and jax). Speed is the same for our runs
-(a pipe message per task of 10 ms-10 s, against pickle-over-pipe in both); the kill, the
-replacement and the pinning are what the benchmark needs.
+measure; issue 8 to keep it): the standard pool cannot kill one hung task (`Future.cancel`
+does nothing once a task runs; the only way out is to terminate the whole pool and lose
+every task in flight), it turns one dead worker into `BrokenProcessPool` for every pending
+task, and it cannot pin a worker before the worker's first import (its `initializer` runs
+after the worker has imported the call's module, i.e. `mgmm_jax` and possibly jax). Speed,
+measured on the shared 2-core development machine (load ~8 from other jobs, so noisy;
+/tmp-style script: 2 spawned workers each, `ProcessPoolExecutor.map` against `map_tasks`
+with `compilation_cache=False`, start-up included): 2000 empty tasks 0.7-0.8 s here
+against 1.2-1.3 s; 1000 tasks sleeping 5 ms 2.98 s against 2.88 s; 1000 tasks busy for
+5 ms of wall time 6.6-10.8 s against 3.9-8.6 s (a worker pinned to a core cannot move to
+whichever core the other jobs leave free). For the bench's runs (0.05-10 s of jax each)
+the pinning is worth ~2x (docs/performance.md) and the protocol's cost is nothing; each
+worker gets the next task ahead in its pipe, so it never waits for the parent.
 """
 
 from __future__ import annotations
@@ -261,13 +267,13 @@ def _worker_main(conn, fn, core: int | None, compilation_cache: bool) -> None:
 
 
 class _Worker:
-    __slots__ = ("conn", "core", "index", "proc", "ready", "t0")
+    __slots__ = ("conn", "core", "proc", "queue", "ready", "t0")
 
     def __init__(self, proc, conn, core):
         self.proc, self.conn, self.core = proc, conn, core
         self.ready = False
-        self.index: int | None = None  # the task it runs
-        self.t0 = 0.0
+        self.queue: deque[int] = deque()  # the tasks sent to it; the first one runs
+        self.t0 = 0.0  # when the first one started
 
     def stop(self, kill: bool) -> None:
         if kill:
@@ -277,6 +283,11 @@ class _Worker:
             self.proc.kill()
             self.proc.join()
         self.conn.close()
+
+
+# Tasks sent ahead to each worker: the next one waits in its pipe while one runs, so a
+# worker never idles for the round trip through the parent (5 ms tasks: ~2x throughput).
+_PREFETCH = 2
 
 
 def _map_processes(fn, tasks: Sequence, n_workers: int, timeout_s, pin: bool,
@@ -307,19 +318,26 @@ def _map_processes(fn, tasks: Sequence, n_workers: int, timeout_s, pin: bool,
         workers[wid] = _Worker(proc, parent, core)
 
     def feed(w: _Worker) -> None:
-        if pending:
-            w.index, w.t0 = pending.popleft(), time.perf_counter()
+        while pending and len(w.queue) < _PREFETCH:
+            i = pending.popleft()
+            if not w.queue:
+                w.t0 = time.perf_counter()
+            w.queue.append(i)
             try:
-                w.conn.send((w.index, tasks[w.index]))
+                w.conn.send((i, tasks[i]))
             except OSError:
-                pass  # it died: its sentinel reports the task
-        else:
-            w.index = None
+                return  # it died: its sentinel reports the task
 
-    def replace(wid: int) -> None:
+    def retire(wid: int) -> int:
+        """Kill worker `wid` and start its replacement; its queued tasks go back to the
+        front of `pending`; returns the task that was running."""
         w = workers[wid]
+        running = w.queue.popleft()
+        pending.extendleft(reversed(w.queue))
+        w.queue.clear()
         w.stop(kill=True)
         start(wid, w.core)
+        return running
 
     try:
         for wid, core in enumerate(worker_cores(n_workers)):
@@ -327,7 +345,7 @@ def _map_processes(fn, tasks: Sequence, n_workers: int, timeout_s, pin: bool,
         while remaining:
             by_handle = {}
             for wid, w in workers.items():
-                if not w.ready or w.index is not None:
+                if not w.ready or w.queue:
                     by_handle[w.conn] = wid
                     by_handle[w.proc.sentinel] = wid
             if not by_handle:  # every worker idle, yet tasks remain: cannot happen
@@ -335,7 +353,7 @@ def _map_processes(fn, tasks: Sequence, n_workers: int, timeout_s, pin: bool,
             wait_s = 0.5
             if timeout_s is not None:
                 now = time.perf_counter()
-                ends = [w.t0 + timeout_s - now for w in workers.values() if w.index is not None]
+                ends = [w.t0 + timeout_s - now for w in workers.values() if w.queue]
                 if ends:
                     wait_s = min(wait_s, max(0.0, min(ends)) + 0.01)
             for handle in wait(list(by_handle), timeout=wait_s):
@@ -354,16 +372,19 @@ def _map_processes(fn, tasks: Sequence, n_workers: int, timeout_s, pin: bool,
                         continue  # the sentinel fires with the pipe; recv next round
                     w.proc.join()
                     code = w.proc.exitcode
-                    if w.index is None:  # died while starting
+                    if not w.queue:  # died while starting
                         start_failures += 1
                         if start_failures >= _MAX_START_FAILURES:
                             raise ExecutorError(f"executor: {start_failures} workers in a row "
                                                 f"died while starting (exit code {code})")
+                        w.stop(kill=True)
+                        start(wid, w.core)
                     else:
+                        seconds = time.perf_counter() - w.t0
+                        index = retire(wid)
                         remaining -= 1
-                        yield Outcome(w.index, False, None, f"worker died (exit code {code})",
-                                      time.perf_counter() - w.t0, w.core)
-                    replace(wid)
+                        yield Outcome(index, False, None, f"worker died (exit code {code})",
+                                      seconds, w.core)
                 elif msg[0] == "ready":
                     w.ready = True
                     start_failures = 0
@@ -372,22 +393,23 @@ def _map_processes(fn, tasks: Sequence, n_workers: int, timeout_s, pin: bool,
                     raise ExecutorError(f"executor: a worker could not start: {msg[1]}")
                 else:
                     index, ok, value, error, seconds, tb = msg
+                    w.queue.popleft()  # == index: a worker answers in order
+                    w.t0 = time.perf_counter()  # the next one in its pipe starts now
                     remaining -= 1
-                    feed(w)  # the next task first, so the worker does not wait on our consumer
+                    feed(w)
                     yield Outcome(index, ok, value, error, seconds, w.core, tb)
             if timeout_s is not None:
                 now = time.perf_counter()
                 for wid, w in list(workers.items()):
-                    if w.index is not None and now - w.t0 > timeout_s:
-                        index, seconds = w.index, now - w.t0
-                        w.index = None
-                        replace(wid)
+                    if w.queue and now - w.t0 > timeout_s:
+                        seconds = now - w.t0
+                        index = retire(wid)
                         remaining -= 1
                         yield Outcome(index, False, None, f"timeout after {timeout_s:g} s",
                                       seconds, w.core)
     finally:
         for w in workers.values():
-            if w.index is not None or not w.ready:
+            if w.queue or not w.ready:
                 w.stop(kill=True)  # a run in flight (closed early or interrupted)
                 continue
             try:
