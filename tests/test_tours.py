@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mgmm_jax.planning import tours
 from mgmm_jax.planning.tours import (
@@ -267,3 +269,96 @@ def test_heuristic_cache_reuses_order_but_reports_exact_cost():
     for k in range(4):
         small.tour(c, mask >> k)
     assert len(small._cache) == 2
+
+
+# --------------------------------------------------------------------------------------
+# The heuristic path (more than EXACT_MAX_GOALS goals)
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("g", [12, 13, 14])
+def test_heuristic_solver_near_the_exact_dp(g):
+    """The solver the search gets above EXACT_MAX_GOALS, forced at 12-14 goals where the DP
+    still runs: valid permutations, never better than the optimum, within a few %."""
+    rng = np.random.default_rng(100 + g)
+    ratios = []
+    for _ in range(3):
+        pts = rng.uniform(0, 50, (g, 2))
+        d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+        d *= 1.0 + 0.1 * rng.random((g, g))  # roadmap distances are not quite symmetric
+        exact = TourTable.build(d)
+        heur = make_tour_solver(d, exact_max_goals=4)
+        assert isinstance(heur, HeuristicTourSolver)
+        c = np.linalg.norm(pts[None] - rng.uniform(0, 50, (12, 1, 2)), axis=-1)
+        masks = rng.integers(1, 1 << g, 12)
+        masks[:4] = (1 << g) - 1
+        first, cost = heur.first_goals(c, masks)
+        _, best = exact.first_goals(c, masks)
+        for q in range(len(masks)):
+            order, oc = heur.tour(c[q], int(masks[q]))
+            _assert_valid_tour(order, int(masks[q]), oc, c[q], d)
+            assert order[0] == first[q] and oc == pytest.approx(cost[q], rel=1e-12)
+        assert np.all(cost >= best * (1 - 1e-12))
+        ratios.extend(cost / best)
+    ratios = np.asarray(ratios)
+    assert ratios.mean() <= 1.01 and ratios.max() <= 1.10, (ratios.mean(), ratios.max())
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(g=st.integers(2, 9), seed=st.integers(0, 2**31 - 1), asym=st.booleans())
+def test_exact_tour_is_a_permutation_no_worse_than_any(g, seed, asym):
+    """Property: the exact open tour visits every goal once, its reported cost is its true
+    cost, and no random permutation (nor the heuristic) is cheaper."""
+    rng = np.random.default_rng(seed)
+    d, c = (_asymmetric if asym else _euclidean)(rng, g)
+    full = (1 << g) - 1
+    order, cost = TourTable.build(d).tour(c, full)
+    _assert_valid_tour(order, full, cost, c, d)
+    for _ in range(20):
+        assert tour_cost(rng.permutation(g).tolist(), c, d) >= cost - 1e-9
+    h_order, h_cost = heuristic_tour(c, d, range(g))
+    _assert_valid_tour(h_order, full, h_cost, c, d)
+    assert h_cost >= cost - 1e-9
+
+
+def _many_goal_scene(n_goals: int = 18):
+    from mgmm_jax.world.scene import scene_from_json
+
+    pts = [(x, y) for x in (8, 18, 28, 38, 44) for y in (10, 22, 34, 44)][:n_goals]
+    return scene_from_json({
+        "format": "mgmm-scene/1", "name": f"many-goals-{n_goals}", "bounds": [0, 0, 50, 50],
+        "obstacles": [{"box": {"center": [23, 16], "half_extent": [2, 2], "angle": 0.3}},
+                      {"box": {"center": [33, 28], "half_extent": [1.5, 3], "angle": 0.0}}],
+        "goals": [{"center": [float(x), float(y)], "half_extent": [1, 1]} for x, y in pts],
+        "start": {"state": [3, 3, 0, 0, 0]}}, "test scene")
+
+
+def _plan_through_the_heuristic(monkeypatch, planner):
+    import mgmm_jax as mg
+    from mgmm_jax.planning.solution import verify
+
+    scene = _many_goal_scene(18)
+    assert scene.n_goals > EXACT_MAX_GOALS
+    calls = []
+    real = HeuristicTourSolver.tour
+
+    def counted(self, *a, **k):
+        calls.append(1)
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(HeuristicTourSolver, "tour", counted)
+    sol = mg.plan(scene, robot="car", planner=planner, seed=0, time_limit=60.0)
+    assert sol.solved, sol.reason
+    assert calls, "the planner did not ask the heuristic tour solver"
+    assert sorted(sol.goal_order) == list(range(scene.n_goals))
+    assert verify(scene, sol).ok
+
+
+def test_more_than_16_goals_plan_end_to_end_rrt(monkeypatch):
+    _plan_through_the_heuristic(monkeypatch, "sequential-rrt")
+
+
+@pytest.mark.slow
+def test_more_than_16_goals_plan_end_to_end_dromos(monkeypatch):
+    # ~10-20 s: every DROMOS tour query above 16 goals is a local search (~5-10 ms).
+    _plan_through_the_heuristic(monkeypatch, "dromos")
