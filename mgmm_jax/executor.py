@@ -40,15 +40,15 @@ measure; issue 8 to keep it): the standard pool cannot kill one hung task (`Futu
 does nothing once a task runs; the only way out is to terminate the whole pool and lose
 every task in flight), it turns one dead worker into `BrokenProcessPool` for every pending
 task, and it cannot pin a worker before the worker's first import (its `initializer` runs
-after the worker has imported the call's module, i.e. `mgmm_jax` and possibly jax). Speed,
-measured on the shared 2-core development machine (load ~8 from other jobs, so noisy;
-/tmp-style script: 2 spawned workers each, `ProcessPoolExecutor.map` against `map_tasks`
-with `compilation_cache=False`, start-up included): 2000 empty tasks 0.7-0.8 s here
-against 1.2-1.3 s; 1000 tasks sleeping 5 ms 2.98 s against 2.88 s; 1000 tasks busy for
-5 ms of wall time 6.6-10.8 s against 3.9-8.6 s (a worker pinned to a core cannot move to
-whichever core the other jobs leave free). For the bench's runs (0.05-10 s of jax each)
-the pinning is worth ~2x (docs/performance.md) and the protocol's cost is nothing; each
-worker gets the next task ahead in its pipe, so it never waits for the parent.
+after the worker has imported the call's module, i.e. `mgmm_jax` and possibly jax). Speed
+(experiments/bench_executor.py: 2 spawned workers each, start-up included), measured on
+the shared 2-core development machine at load 8-10 from other jobs, so noisy: 2000 empty
+tasks 0.7-0.9 s here against 1.8 s; 1000 tasks sleeping 5 ms 3.3-3.5 s against 3.3-3.7 s;
+1000 tasks busy for 5 ms of wall time 9.6-10.8 s against 6.0-8.6 s (a worker pinned to a
+core cannot move to whichever core the other jobs leave free). For the bench's runs
+(0.05-10 s of jax each) the pinning is worth ~2x (docs/performance.md) and the protocol's
+cost is nothing; each worker gets its next task ahead in its pipe, so it never waits for
+the parent.
 """
 
 from __future__ import annotations
