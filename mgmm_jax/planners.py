@@ -1,23 +1,44 @@
 """The planner registry and `plan`, the one call that turns a scene into a verified solution.
 
-    dromos          = grouped search + roadmap guide (planning/search.py, planning/roadmap.py)
+    dromos          = grouped search + roadmap guide (planning/search.py, planning/roadmap.py);
+                      configured by `DromosConfig`
     sequential-rrt  = goals in one tour order from the root (over roadmap distances), then a
-                      kinodynamic RRT to each in turn (planning/rrt.py)
+                      kinodynamic RRT to each in turn (planning/rrt.py); `SequentialRRTConfig`
 
-Every solved result has passed `verify` (exact geometry) before it is returned; a failure
-returns `solved=False` with `stats["reason"]` and does not raise. The one refusal that does
-raise is a start state invalid for the chosen robot (`PlanningError`).
+A planner function takes (scene, sdf, robot, start, seed, deadline, config) and returns a
+`PlannerOutput`. Every solved result has passed `verify` (exact geometry) before `plan`
+returns it; a failure returns `solved=False` with `stats["reason"]` and does not raise. The
+refusals that raise are a start state invalid for the chosen robot (`PlanningError`) and a
+config of the wrong type (`MgmmError`).
+
+Stage times in `Solution.stats` (seconds; the same meaning for every planner, a key is
+absent when its stage did not run):
+
+    time_load     reading the scene file (0 when a Scene was given)
+    time_sdf      the signed-distance grid
+    time_roadmap  roadmap sampling, edge checks and Dijkstra from every goal
+    time_guide    the guide's precompute (RoadmapGuide's waypoint table)
+    time_tours    the tour solver: DROMOS's exact tour table over the guide's goal distances,
+                  SequentialRRT's root tour
+    time_search   the tree search itself (tours excluded; rescues included)
+    time_rescue   the part of time_search spent building rescue lattices
+    time_verify   the exact verification of the result
+
+and counters: iterations, tree_size, extensions, groups (DROMOS), rescues (DROMOS),
+goals_done (SequentialRRT), roadmap_edges, verify_exact_checks.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
 from mgmm_jax.errors import MgmmError, PlanningError
-from mgmm_jax.planning.extend import stream_rng
+from mgmm_jax.planning.extend import DeadlinePassed, check_deadline, stream_rng
 from mgmm_jax.planning.roadmap import RoadmapConfig, RoadmapGuide, build_roadmap
 from mgmm_jax.planning.rrt import RRTConfig, sequential_rrt
 from mgmm_jax.planning.search import SearchConfig, grouped_search
@@ -29,61 +50,140 @@ from mgmm_jax.world.scene import Scene, load_scene
 from mgmm_jax.world.sdf import certified_valid, scene_sdf
 
 
-def _roadmap_guide(scene, sdf, robot, seed, stats):
-    """The seeded roadmap and its guide (waypoints, goal distances), timed into `stats`."""
+@dataclasses.dataclass(frozen=True)
+class DromosConfig:
+    """DROMOS: the roadmap, its guide's waypoint lookahead (m) and the grouped search."""
+
+    roadmap: RoadmapConfig = RoadmapConfig()  # noqa: RUF009 (frozen, so one shared default is safe)
+    search: SearchConfig = SearchConfig()  # noqa: RUF009
+    lookahead: float = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SequentialRRTConfig:
+    """SequentialRRT: the roadmap (for the root tour's distances) and the RRTs."""
+
+    roadmap: RoadmapConfig = RoadmapConfig()  # noqa: RUF009
+    rrt: RRTConfig = RRTConfig()  # noqa: RUF009
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerOutput:
+    """What a planner function returns to `plan`.
+
+    Attributes:
+        trajectory: (states f[T+1,dx], controls f[T,2], dt f[T]) or None when unsolved.
+        reason: why it is unsolved ("" when solved): "time_limit", "unreachable_goal [..]".
+        stats: stage times and counters (see the module doc).
+        debug: the planner's tree / roadmap, for pictures.
+    """
+
+    trajectory: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    reason: str = ""
+    stats: dict = dataclasses.field(default_factory=dict)
+    debug: dict = dataclasses.field(default_factory=dict)
+
+
+def _roadmap_guide(scene, sdf, robot, seed, cfg: RoadmapConfig, lookahead: float, deadline,
+                   stats):
+    """The seeded roadmap and its guide (waypoints, goal distances), timed into `stats`.
+    Raises DeadlinePassed."""
     t = time.perf_counter()
-    rm = build_roadmap(scene, sdf, robot, stream_rng(seed, "roadmap"), RoadmapConfig())
+    rm = build_roadmap(scene, sdf, robot, stream_rng(seed, "roadmap"), cfg, deadline)
     stats["time_roadmap"] = time.perf_counter() - t
     stats["roadmap_edges"] = len(rm.edges)
     t = time.perf_counter()
-    guide = RoadmapGuide(rm)
-    stats["time_tours"] = time.perf_counter() - t
+    guide = RoadmapGuide(rm, lookahead, deadline)
+    stats["time_guide"] = time.perf_counter() - t
+    check_deadline(deadline)
     return rm, guide
 
 
-def _dromos(scene, sdf, robot, start, seed, deadline, stats):
-    rm, guide = _roadmap_guide(scene, sdf, robot, seed, stats)
-    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, SearchConfig(),
+def _dromos(scene, sdf, robot, start, seed, deadline, config: DromosConfig) -> PlannerOutput:
+    stats: dict = {}
+    try:
+        rm, guide = _roadmap_guide(scene, sdf, robot, seed, config.roadmap, config.lookahead,
+                                   deadline, stats)
+    except DeadlinePassed:
+        return PlannerOutput(None, "time_limit", stats)
+    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, config.search,
                          deadline=deadline)
-    stats["time_search"] = res.seconds
-    stats.update(iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
+    stats.update(time_tours=res.tour_seconds, time_search=res.seconds,
+                 iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
                  extensions=res.extensions, rescues=res.rescues, time_rescue=res.rescue_seconds)
+    debug = {"tree": res.tree, "roadmap": rm}
     if not res.solved:
-        return None, res.reason, {"tree": res.tree, "roadmap": rm}
+        return PlannerOutput(None, res.reason, stats, debug)
     _, states, controls, dt = res.tree.path_to(res.node)
-    return (states, controls, dt), "", {"tree": res.tree, "roadmap": rm}
+    return PlannerOutput((states, controls, dt), "", stats, debug)
 
 
-def _sequential_rrt(scene, sdf, robot, start, seed, deadline, stats):
+def _sequential_rrt(scene, sdf, robot, start, seed, deadline,
+                    config: SequentialRRTConfig) -> PlannerOutput:
     # The one tour at the root runs over the roadmap's shortest paths (as DROMOS's does), not
     # straight lines through walls: in storage and maze scenes that order is much shorter.
-    rm, guide = _roadmap_guide(scene, sdf, robot, seed, stats)
+    stats: dict = {}
+    try:
+        rm, guide = _roadmap_guide(scene, sdf, robot, seed, config.roadmap, 5.0, deadline,
+                                   stats)
+    except DeadlinePassed:
+        return PlannerOutput(None, "time_limit", stats)
     costs = (guide.start_costs(rm.start_vertex), guide.goal_distances())
-    res = sequential_rrt(scene, sdf, robot, start, seed, deadline, RRTConfig(), costs)
-    stats.update(time_search=res.seconds, iterations=res.iterations, tree_size=res.tree_size,
-                 extensions=res.extensions, time_tours=res.tour_seconds, goals_done=res.goals_done)
-    debug = {"tree": res.tree}
+    res = sequential_rrt(scene, sdf, robot, start, seed, deadline, config.rrt, costs)
+    stats.update(time_tours=res.tour_seconds, time_search=res.seconds,
+                 iterations=res.iterations, tree_size=res.tree_size, extensions=res.extensions,
+                 goals_done=res.goals_done)
+    debug = {"tree": res.tree, "roadmap": rm}
     if not res.solved:
-        return None, res.reason, debug
-    return (res.states, res.controls, res.dt), "", debug
+        return PlannerOutput(None, res.reason, stats, debug)
+    return PlannerOutput((res.states, res.controls, res.dt), "", stats, debug)
 
 
-VERIFY_RESERVE_S = 0.1
+@dataclasses.dataclass(frozen=True)
+class _Planner:
+    fn: Callable[..., PlannerOutput]
+    config: type
 
-PLANNERS = {"dromos": _dromos, "sequential-rrt": _sequential_rrt}
+
+PLANNERS = {"dromos": _Planner(_dromos, DromosConfig),
+            "sequential-rrt": _Planner(_sequential_rrt, SequentialRRTConfig)}
 PLANNER_NAMES = tuple(PLANNERS)
 
+# The search stops this long (at most half the limit) before the deadline, so that the exact
+# verification of a solution found late still fits in the limit (it takes ~5-50 ms warm).
+VERIFY_RESERVE_S = 0.1
 
-def make_planner(name: str):
-    """The planner function called `name`."""
+
+def _spec(name: str) -> _Planner:
     try:
         return PLANNERS[name]
     except KeyError:
         raise MgmmError(f"unknown planner {name!r}; known planners: {', '.join(PLANNERS)}") from None
 
 
+def make_planner(name: str) -> Callable[..., PlannerOutput]:
+    """The planner function called `name`: fn(scene, sdf, robot, start, seed, deadline,
+    config) -> PlannerOutput."""
+    return _spec(name).fn
+
+
+def planner_config(name: str, config=None):
+    """`config` checked against planner `name` (its default config when None).
+
+    Raises:
+        MgmmError: unknown planner, or a config that is not the planner's config class.
+    """
+    spec = _spec(name)
+    if config is None:
+        return spec.config()
+    if not isinstance(config, spec.config):
+        raise MgmmError(f"config: planner {name!r} takes a {spec.config.__name__}, not a "
+                        f"{type(config).__name__} ({config!r})")
+    return config
+
+
 def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "dromos",
-         seed: int = 0, time_limit: float = 10.0, return_debug: bool = False):
+         seed: int = 0, time_limit: float = 10.0, config=None, return_debug: bool = False):
     """Plan a trajectory that visits every goal of `scene`.
 
     Args:
@@ -91,30 +191,51 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
             reading it, as the paper measures).
         robot: "car", "snake" or a Robot.
         planner: a name from PLANNER_NAMES.
-        seed: the same seed gives the same solution.
-        time_limit: seconds for the whole run, scene reading included.
+        seed: the same seed gives the same solution, whatever the machine's speed (the seed
+            spawns independent random streams for the roadmap, the search and the steering
+            kernel; the clock only decides when a run stops).
+        time_limit: seconds for the whole run, scene reading included. Every stage looks at
+            the deadline between its steps (the SDF, the roadmap between its kernel calls,
+            the guide per goal, the search per iteration, verification per chunk of exact
+            checks) and the run returns `solved=False`, reason "time_limit", as soon as it has
+            passed. A run's wall time is then at most the limit plus one step of the stage
+            running at the deadline: measured max(runtime - limit) = 0.0xx s over limits
+            0.02-0.5 s on the example scenes (warm kernels; see tests/test_time_limits.py),
+            more when a kernel compiles inside the run (a cold process) or a rescue lattice
+            (~0.1-0.3 s) is being built at the deadline. The search stops VERIFY_RESERVE_S
+            (at most half the limit) early so that a late solution's verification fits.
+        config: the planner's config (`DromosConfig`, `SequentialRRTConfig`); None: defaults.
         return_debug: also return a dict with the planner's tree / roadmap (for pictures).
 
     Returns:
-        Solution (and the debug dict when asked). `stats` holds the time per stage (sdf,
-        roadmap, tours, search, verify), iterations, tree size and groups.
+        Solution (and the debug dict when asked). `stats` holds the stage times and counters
+        listed in the module doc, and `reason` when unsolved.
 
     Raises:
         SceneError: the scene file is invalid. PlanningError: the start state is invalid
-        for the robot. MgmmError: unknown robot or planner name.
+        for the robot. MgmmError: unknown robot or planner name, a config of the wrong type.
     """
     t0 = time.perf_counter()
-    fn = make_planner(planner)
+    deadline = t0 + time_limit
+    fn = _spec(planner).fn
+    config = planner_config(planner, config)
+    stats: dict = {"seed": seed, "time_limit": time_limit}
     if not isinstance(scene, Scene):
         scene = load_scene(scene)
+    stats["time_load"] = time.perf_counter() - t0
     robot = make_robot(robot) if isinstance(robot, str) else robot
-    # Keep back a little of the limit for the exact verification of the result.
-    deadline = t0 + max(time_limit - VERIFY_RESERVE_S, 0.5 * time_limit)
-    stats: dict = {"seed": seed, "time_limit": time_limit}
     if scene.n_goals > MAX_GOALS:
         raise PlanningError(f"scene {scene.name!r} has {scene.n_goals} goals; the planners "
                             f"handle at most {MAX_GOALS}")
     start = robot.start_state(scene.start)
+
+    def unsolved(reason: str, debug=None):
+        sol = Solution.unsolved(scene.name, planner, robot.name, reason,
+                                time.perf_counter() - t0, robot.dx, **stats)
+        return (sol, debug or {}) if return_debug else sol
+
+    if time.perf_counter() >= deadline:
+        return unsolved("time_limit")
     t = time.perf_counter()
     sdf = scene_sdf(scene)
     stats["time_sdf"] = time.perf_counter() - t
@@ -124,12 +245,15 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
         raise PlanningError(
             f"scene {scene.name!r}: the start state {np.round(start, 3).tolist()} is invalid for "
             f"the {robot.name} (a body touches an obstacle or leaves the bounds)")
-    traj, reason, debug = fn(scene, sdf, robot, start, seed, deadline, stats)
-    if traj is None:
-        sol = Solution.unsolved(scene.name, planner, robot.name, reason,
-                                time.perf_counter() - t0, robot.dx, **stats)
-        return (sol, debug) if return_debug else sol
-    states, controls, dt = (np.asarray(x, dtype=np.float64) for x in traj)
+    if time.perf_counter() >= deadline:
+        return unsolved("time_limit")
+    # The search's own deadline keeps back a little for the verification of its result.
+    search_deadline = deadline - min(VERIFY_RESERVE_S, 0.5 * time_limit)
+    out = fn(scene, sdf, robot, start, seed, search_deadline, config)
+    stats.update(out.stats)
+    if out.trajectory is None:
+        return unsolved(out.reason, out.debug)
+    states, controls, dt = (np.asarray(x, dtype=np.float64) for x in out.trajectory)
     states[0] = start  # the float32 tree holds the start rounded; formats wants it exact
     hits = goal_hits(scene, states)
     first = np.where(hits.any(axis=0), hits.argmax(axis=0), -1)
@@ -137,13 +261,12 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
     sol = Solution(scene.name, planner, robot.name, True, states, controls, dt, order,
                    [int(first[g]) for g in order], path_length(states), 0.0, stats)
     t = time.perf_counter()
-    check = verify(scene, sol, robot)
+    check = verify(scene, sol, robot, deadline=deadline)
     stats["time_verify"] = time.perf_counter() - t
     stats["verify_exact_checks"] = check.exact_checks
-    runtime = time.perf_counter() - t0
     if not check.ok:
-        sol = Solution.unsolved(scene.name, planner, robot.name, f"verify_failed: {check.reason}",
-                                runtime, robot.dx, **stats)
-    else:
-        sol.runtime_s = runtime
-    return (sol, debug) if return_debug else sol
+        # A verification that ran out of time leaves the solution unproven: unsolved.
+        return unsolved("time_limit" if check.reason == "time_limit"
+                        else f"verify_failed: {check.reason}", out.debug)
+    sol.runtime_s = time.perf_counter() - t0
+    return (sol, out.debug) if return_debug else sol

@@ -3,13 +3,22 @@ the command line, and a statistical success test on small scenes."""
 
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 from conftest import EXAMPLES
 
 import mgmm_jax as mg
-from mgmm_jax.planning.roadmap import RoadmapGuide, build_roadmap
+from mgmm_jax.planners import (
+    DromosConfig,
+    PlannerOutput,
+    SequentialRRTConfig,
+    make_planner,
+    planner_config,
+)
+from mgmm_jax.planning.roadmap import RoadmapConfig, RoadmapGuide, build_roadmap
+from mgmm_jax.planning.rrt import RRTConfig
 from mgmm_jax.planning.search import SearchConfig, grouped_search
 from mgmm_jax.planning.solution import load_solution, verify
 from mgmm_jax.world.scene import scene_from_json
@@ -18,20 +27,81 @@ from mgmm_jax.world.sdf import scene_sdf
 SMALL = EXAMPLES / "random-4-000.json"
 
 
+STAGES = ("time_load", "time_sdf", "time_roadmap", "time_guide", "time_tours", "time_search",
+          "time_verify")
+
+
+@pytest.fixture(scope="module")
+def warm_planners():
+    """Every planner and robot planned once first, so that no test below spends its time
+    limit compiling kernels."""
+    for planner in mg.PLANNER_NAMES:
+        for robot in mg.ROBOT_NAMES:
+            mg.plan(SMALL, robot, planner, seed=0, time_limit=300.0)
+
+
 @pytest.mark.parametrize("planner", mg.PLANNER_NAMES)
 @pytest.mark.parametrize("robot", mg.ROBOT_NAMES)
-def test_every_planner_and_robot(planner, robot):
-    sol = mg.plan(SMALL, robot, planner, seed=1, time_limit=8.0)
-    if sol.solved:
-        check = verify(mg.load_scene(SMALL), sol, mg.make_robot(robot), exact_only=True)
-        assert check.ok, check.reason
-        assert sol.goal_order and sorted(sol.goal_order) == [0, 1, 2]
-        for k in ("time_sdf", "time_search", "time_verify", "iterations", "tree_size"):
-            assert k in sol.stats
-    else:
-        assert sol.reason and len(sol.states) == 0
-    if planner == "dromos" and robot == "car":
-        assert sol.solved, sol.reason
+def test_every_planner_and_robot(planner, robot, warm_planners):
+    """Every planner solves the easy 3-goal example with every robot (a seed fixed, a
+    generous limit), and the result passes the exact-only verification."""
+    sol = mg.plan(SMALL, robot, planner, seed=1, time_limit=60.0)
+    assert sol.solved, sol.reason
+    check = verify(mg.load_scene(SMALL), sol, mg.make_robot(robot), exact_only=True)
+    assert check.ok, check.reason
+    assert sorted(sol.goal_order) == [0, 1, 2]
+    for k in (*STAGES, "iterations", "tree_size", "extensions"):
+        assert k in sol.stats, k
+    # the stages are disjoint parts of the run
+    assert sum(sol.stats[k] for k in STAGES) <= sol.runtime_s + 1e-6
+
+
+@pytest.mark.parametrize("robot", mg.ROBOT_NAMES)
+def test_sequential_rrt_statistical_success(robot, warm_planners, example_scenes):
+    """SequentialRRT solves the easy example from several seeds (the seeds fixed)."""
+    scene = example_scenes["random-4-000"]
+    solved = [mg.plan(scene, robot, "sequential-rrt", seed=s, time_limit=60.0).solved
+              for s in range(3)]
+    assert all(solved), solved
+
+
+def test_snake_dromos_statistical_success(warm_planners, example_scenes):
+    scene = example_scenes["random-4-000"]
+    solved = [mg.plan(scene, "snake", "dromos", seed=s, time_limit=60.0).solved
+              for s in range(3)]
+    assert all(solved), solved
+
+
+def test_configs_are_checked_and_used(warm_planners, example_scenes):
+    scene = example_scenes["random-4-000"]
+    with pytest.raises(mg.MgmmError, match="takes a DromosConfig, not a SequentialRRTConfig"):
+        mg.plan(scene, "car", "dromos", config=SequentialRRTConfig())
+    with pytest.raises(mg.MgmmError, match="takes a SequentialRRTConfig, not a dict"):
+        mg.plan(scene, "car", "sequential-rrt", config={"batch": 3})
+    sol = mg.plan(scene, "car", "dromos", seed=1, time_limit=60.0,
+                  config=DromosConfig(search=SearchConfig(batch=32)))
+    assert sol.solved and sol.stats["extensions"] == 32 * sol.stats["iterations"]
+    sol = mg.plan(scene, "car", "sequential-rrt", seed=1, time_limit=60.0,
+                  config=SequentialRRTConfig(rrt=RRTConfig(batch=48)))
+    assert sol.solved and sol.stats["extensions"] == 48 * sol.stats["iterations"]
+    # a smaller roadmap has fewer edges
+    few = mg.plan(scene, "car", "dromos", seed=1, time_limit=60.0,
+                  config=DromosConfig(roadmap=RoadmapConfig(samples=500)))
+    assert few.stats["roadmap_edges"] < sol.stats["roadmap_edges"]
+
+
+def test_planner_functions_return_typed_output(warm_planners, example_scenes):
+    scene = example_scenes["random-4-000"]
+    robot = mg.make_robot("car")
+    start = robot.start_state(scene.start)
+    for name in mg.PLANNER_NAMES:
+        out = make_planner(name)(scene, scene_sdf(scene), robot, start, 1,
+                                 time.perf_counter() + 60.0, planner_config(name))
+        assert isinstance(out, PlannerOutput) and out.reason == ""
+        states, controls, dt = out.trajectory
+        assert len(states) == len(controls) + 1 == len(dt) + 1
+        assert out.debug["tree"] is not None and out.debug["roadmap"] is not None
+        assert {"time_roadmap", "time_guide", "time_tours", "time_search"} <= set(out.stats)
 
 
 def test_solution_file_roundtrip(tmp_path, maze_scene):
@@ -158,7 +228,9 @@ def test_provably_unreachable_goal_stops_early():
     robot = mg.make_robot("car")
     assert unreachable_goals(scene, scene_sdf(scene), robot) == [1]
     for planner in mg.PLANNER_NAMES:
-        sol = mg.plan(scene, robot, planner, time_limit=10.0)
+        # a far limit (a first run in a new grid shape may compile for seconds): the check
+        # runs after UNREACHABLE_CHECK_S of search whatever the limit
+        sol = mg.plan(scene, robot, planner, time_limit=120.0)
         # only the reachability check gives this reason: the search stopped early
         assert not sol.solved and sol.reason == "unreachable_goal [1]"
     # an open scene has no unreachable goal

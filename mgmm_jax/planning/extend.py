@@ -11,6 +11,7 @@ never draw the same numbers, and adding draws to one leaves the others unchanged
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +30,17 @@ from mgmm_jax.world.sdf import SdfGrid
 UNREACHABLE_CHECK_S = 1.0
 
 STREAMS = ("roadmap", "search", "rrt", "device")
+
+
+class DeadlinePassed(Exception):
+    """Raised by a planning stage (roadmap, guide) that saw its deadline pass; `plan` turns
+    it into an unsolved result with reason "time_limit". Not an input error."""
+
+
+def check_deadline(deadline: float | None) -> None:
+    """Raise DeadlinePassed when `deadline` (a `time.perf_counter()` time) has passed."""
+    if deadline is not None and time.perf_counter() >= deadline:
+        raise DeadlinePassed
 
 
 def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:

@@ -20,9 +20,10 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from mgmm_jax.planning.extend import check_deadline
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
-from mgmm_jax.world.sdf import SdfGrid, certified_valid, pad_pow2, sdf_lookup
+from mgmm_jax.world.sdf import SdfGrid, certified_valid, map_rows, pad_pow2, sdf_lookup
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +88,7 @@ def _edge_clear(sdf: SdfGrid, a, b, radius, n_points: int):
 
 
 def sample_states(scene: Scene, sdf: SdfGrid, robot: Robot, n: int, rng: np.random.Generator,
-                  batch: int = 4096, headings: int = 1) -> np.ndarray:
+                  batch: int = 4096, headings: int = 1, deadline: float | None = None) -> np.ndarray:
     """n valid robot states (x, y, theta, 0, 0, trailers = theta): f64[n,dx].
 
     Positions are uniform over the scene. With `headings` = H > 1, each position is tried at
@@ -95,11 +96,14 @@ def sample_states(scene: Scene, sdf: SdfGrid, robot: Robot, n: int, rng: np.rand
     heading, when any of them is valid: the vertices are then uniform over the positions
     where the robot fits at all, so a corridor the robot fits only lengthwise still gets
     its vertices (a random heading fits there too rarely for a uniform sampler to see).
+
+    Raises DeadlinePassed between validity batches once `deadline` has passed.
     """
     xmin, ymin, xmax, ymax = scene.bounds
     per = max(batch // headings, 1)
     out, have = [], 0
     for _ in range(200):
+        check_deadline(deadline)
         s = np.zeros((per, headings, robot.dx))
         s[..., 0] = rng.uniform(xmin, xmax, per)[:, None]
         s[..., 1] = rng.uniform(ymin, ymax, per)[:, None]
@@ -122,10 +126,14 @@ def half_width(robot: Robot) -> float:
 
 
 def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Generator,
-                  cfg: RoadmapConfig = RoadmapConfig()) -> Roadmap:
-    """Sample, connect, check and search the roadmap of a scene."""
+                  cfg: RoadmapConfig = RoadmapConfig(), deadline: float | None = None) -> Roadmap:
+    """Sample, connect, check and search the roadmap of a scene.
+
+    Raises DeadlinePassed (planning/extend.py) between its batched kernels once `deadline`
+    (a `time.perf_counter()` time) has passed: it ends at most one kernel call (~10 ms) late.
+    """
     verts = sample_states(scene, sdf, robot, cfg.samples, rng, cfg.sample_batch,
-                          cfg.headings)[:, :2]
+                          cfg.headings, deadline)[:, :2]
     xy = np.concatenate([verts, scene.start[None, :2], scene.goals[:, :2]])
     g = scene.n_goals
     start_vertex = len(xy) - g - 1
@@ -153,16 +161,18 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
             sel = np.flatnonzero((lengths >= lo) & (lengths < hi))
             if len(sel) == 0:
                 continue
+            check_deadline(deadline)
             npts = int(np.ceil(min(hi, cfg.max_edge) / cfg.edge_step)) + 1
             npts = min(npts, n_points)
             aa = pad_pow2(a[sel], minimum=1024).astype(np.float32)
             bb = pad_pow2(b[sel], minimum=1024).astype(np.float32)
-            res = np.asarray(_edge_clear(sdf, aa, bb, jnp.float32(half_width(robot)), npts))
+            res = map_rows(functools.partial(_edge_clear, sdf, radius=half_width(robot), n_points=npts), aa, bb)
             ok[sel] = res[: len(sel)]
         pairs = pairs[ok]
         w = np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=1)
     else:
         w = np.zeros(0)
+    check_deadline(deadline)
     n = len(xy)
     graph = csr_matrix((np.concatenate([w, w]),
                         (np.concatenate([pairs[:, 0], pairs[:, 1]]),
@@ -178,10 +188,12 @@ class RoadmapGuide:
     The waypoint of a (region, goal) pair is the first vertex on the region's shortest
     path to the goal that lies at least `lookahead` metres of path ahead (or the goal),
     precomputed for every vertex and goal at once by pointer doubling over Dijkstra's
-    predecessor trees.
+    predecessor trees. It implements the `Guide` protocol of `planning/search.py`.
+
+    Raises DeadlinePassed (planning/extend.py) between goals once `deadline` has passed.
     """
 
-    def __init__(self, roadmap, lookahead: float = 5.0):
+    def __init__(self, roadmap, lookahead: float = 5.0, deadline: float | None = None):
         self.rm = roadmap
         self.lookahead = lookahead
         dist = roadmap.dist
@@ -193,15 +205,16 @@ class RoadmapGuide:
             self._dist = np.where(np.isfinite(dist), dist, 2.0 * eu + 1e3)
         else:
             self._dist = dist
-        self._wp = self._waypoints(roadmap, lookahead)
+        self._wp = self._waypoints(roadmap, lookahead, deadline)
 
     @staticmethod
-    def _waypoints(rm, lookahead: float) -> np.ndarray:
+    def _waypoints(rm, lookahead: float, deadline: float | None = None) -> np.ndarray:
         """i64[G,V]: the waypoint vertex of every (goal, vertex)."""
         n_goals, n = rm.dist.shape
         verts = np.arange(n)
         out = np.empty((n_goals, n), dtype=np.int64)
         for g in range(n_goals):
+            check_deadline(deadline)
             d = rm.dist[g]
             up = np.where(rm.pred[g] >= 0, rm.pred[g], verts)  # the root points to itself
             jumps = [up]

@@ -43,7 +43,7 @@ class RRTConfig:
     file_every: int = 5
     # A random target is a direction to grow in, not a place to stop at: arrive only very
     # close, so an extension runs its full duration unless it meets an obstacle.
-    steer: SteerConfig = SteerConfig(arrive=0.3, slow_clearance=0.3, reverse=0.15)
+    steer: SteerConfig = SteerConfig(arrive=0.3, slow_clearance=0.3, reverse=0.15)  # noqa: RUF009
 
 
 @dataclasses.dataclass
@@ -56,8 +56,8 @@ class RRTResult:
     iterations: int
     tree_size: int
     extensions: int
-    seconds: float
-    tour_seconds: float
+    seconds: float  # the RRTs (not the root tour)
+    tour_seconds: float  # the root tour
     reason: str = ""
     goals_done: int = 0
     tree: MotionTree | None = None
@@ -104,7 +104,10 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
     """Plan to every goal of `scene` in one fixed order, one RRT per goal.
 
     The order is the optimal open tour from the start over `tour_costs` = (f[G] start to
-    goal, f[G,G] goal to goal), by default straight-line distances.
+    goal, f[G,G] goal to goal), by default straight-line distances. The host draws come from
+    the seed's "rrt" stream (`planning/extend.py`); the clock only decides when it stops
+    (and, after `UNREACHABLE_CHECK_S`, whether an unsolvable scene is reported early). The
+    run ends at most one iteration past `deadline`.
     """
     t0 = time.perf_counter()
     setup = SearchSetup.start(scene, robot, start_state, seed, stream="rrt")
@@ -128,8 +131,8 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
 
     def _unreachable(blocked):
         return RRTResult(False, None, None, None, order, it, tree.size, extensions,
-                         time.perf_counter() - t0, tour_seconds, f"unreachable_goal {blocked}",
-                         n_goals - len(pending), tree)
+                         time.perf_counter() - t0 - tour_seconds, tour_seconds,
+                         f"unreachable_goal {blocked}", n_goals - len(pending), tree)
     while pending and time.perf_counter() < deadline:
         if check_at is not None and time.perf_counter() > check_at:
             check_at = None
@@ -171,7 +174,7 @@ def sequential_rrt(scene: Scene, sdf: SdfGrid, robot: Robot, start_state, seed: 
         if file_mask.any():
             new = ids[file_mask]
             cand.add(new, tree.states[new, :2])
-    seconds = time.perf_counter() - t0
+    seconds = time.perf_counter() - t0 - tour_seconds
     if pending:
         return RRTResult(False, None, None, None, order, it, tree.size, extensions, seconds,
                          tour_seconds, "time_limit", n_goals - len(pending), tree)

@@ -1,16 +1,20 @@
 """The grouped motion-tree search of DROMOS (and, with another guide, of MGMM).
 
 The tree is partitioned into groups keyed by (region, unreached goals), where a node's
-region is its nearest guide vertex. A group's tour is the optimal open tour over its
+region is given by the guide (`Guide`; DROMOS: its nearest roadmap vertex). A group's tour is the optimal open tour over its
 unreached goals from its region (one O(G) read of the exact tour table), and its weight
 is the published code's 1e10 / (cost * 2^(1 + #unreached)), discounted by 0.95 each time
 the group is selected. Each host iteration:
 
-1. takes the heaviest groups, picks random nodes in them and, per node, a target near the
-   guide path to the group's first tour goal (follow) or anywhere (explore);
-2. extends all of them in ONE batched `steer_batch` call;
-3. appends the accepted steps to the tree, updates the reached-goal masks, and files the
-   new nodes into (possibly new) groups.
+1. `_select`: takes the heaviest groups, picks random nodes in them and, per node, a
+   target near the guide path to the group's first tour goal (follow) or anywhere (explore);
+2. `_extend`: extends all of them in ONE batched `steer_batch` call (`planning/extend.py`),
+   appending the accepted steps to the tree with their reached-goal masks;
+3. `_maybe_rescue`: the narrow-passage rescue's bookkeeping (below);
+4. `_update`: stops at a node that reached every goal, or files the new nodes into
+   (possibly new) groups.
+
+The steps read and update one `_State`; the loop in `grouped_search` only sequences them.
 
 It stops when a node has reached every goal, or at the time limit.
 
@@ -43,20 +47,57 @@ _LOG2 = float(np.log(2.0))
 
 
 class Guide(Protocol):
-    """What the grouped search needs from a roadmap (DROMOS) or a memory map (MGMM)."""
+    """What the grouped search needs from a guide: the roadmap's for DROMOS
+    (`planning.roadmap.RoadmapGuide`), the motion memory's for MGMM, or a test's
+    straight-line one (tests/test_search.py).
+
+    A guide partitions the plane into R regions (ints 0..R-1) and knows, per region and goal,
+    a cost to the goal and a point to steer toward. The search files every tree node into the
+    group (region, unreached goals), orders each group's goals by the optimal open tour over
+    `start_costs` and `goal_distances`, weights groups by that tour's cost and steers each
+    group's nodes toward `waypoint(region, first tour goal)`. Costs are in metres or anything
+    consistent; they need not be exact, only rank the ways to the goals.
+
+    Every method is called from the host loop with numpy arrays and must not draw random
+    numbers (the search's draws come from its own generator); `waypoint` runs once per
+    iteration over the whole batch, so it should be an array lookup, not a search.
+    """
 
     def region(self, xy: np.ndarray) -> np.ndarray:
-        """i64[M] region (guide vertex) of each position f[M,2]."""
+        """The region of each position.
+
+        Args:
+            xy: f64[M, 2] positions (M >= 1).
+
+        Returns:
+            i64[M] region ids in 0..R-1.
+        """
 
     def start_costs(self, region) -> np.ndarray:
-        """f64[..., G] guide cost from a region (or an array of regions) to every goal."""
+        """The guide's cost from a region to every goal.
+
+        Args:
+            region: an int, or i64[M] region ids.
+
+        Returns:
+            f64[G] (for an int) or f64[M, G]; np.inf where the guide sees no way (the group
+            then gets the lowest weight and no tour goal, and its nodes explore).
+        """
 
     def goal_distances(self) -> np.ndarray:
-        """f64[G,G] guide cost between goals (the tour table's input)."""
+        """f64[G, G]: the guide's cost from goal i to goal j (finite; the diagonal 0), the
+        input of the exact tour table (`planning/tours.py`). Called once per search."""
 
     def waypoint(self, region, goal) -> np.ndarray:
-        """f64[..., 2] the point to steer toward from `region`, ahead along the guide path
-        to `goal` (ints, or i64 arrays of one shape)."""
+        """The point to steer toward from `region` on the way to `goal`: a few metres ahead
+        along the guide's path (the goal's centre when it is that close).
+
+        Args:
+            region, goal: ints, or i64 arrays of one shape S (goal in 0..G-1).
+
+        Returns:
+            f64[*S, 2] positions.
+        """
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,7 +138,7 @@ class SearchConfig:
     target_noise: float = 1.0
     discount: float = 0.95
     file_every: int = 5
-    steer: SteerConfig = SteerConfig(reverse=0.15, slow_clearance=0.2)
+    steer: SteerConfig = SteerConfig(reverse=0.15, slow_clearance=0.2)  # noqa: RUF009
     rescue_after: int = 150
     rescue_share: float = 0.5
     rescue_temperature: float = 1.0
@@ -120,7 +161,9 @@ class SearchResult:
     extensions: int = 0
     table: _Groups | None = None  # the group bookkeeping, for tests and pictures
     rescues: int = 0  # narrow-passage rescues started
-    rescue_seconds: float = 0.0  # time spent building their lattices
+    rescue_seconds: float = 0.0  # time spent building their lattices (part of `seconds`)
+    tour_seconds: float = 0.0  # building the tour table (not part of `seconds`)
+    rescue_starts: list = dataclasses.field(default_factory=list)  # iterations they began at
 
 
 def _in_disc(rng: np.random.Generator, radius: float, n: int) -> np.ndarray:
@@ -244,148 +287,228 @@ class _Rescue:
         return parents, targets, sign.astype(np.float32)
 
 
+@dataclasses.dataclass
+class _State:
+    """Everything one grouped search changes as it runs (the step functions below read and
+    update it; the loop in `grouped_search` only sequences them)."""
+
+    scene: Scene
+    sdf: SdfGrid
+    robot: Robot
+    guide: Guide
+    cfg: SearchConfig
+    setup: SearchSetup
+    groups: _Groups
+    t0: float
+    tour_seconds: float
+    it: int = 0
+    extensions: int = 0
+    rescue_on: bool = False  # the robot is one the lattice covers (no trailers)
+    rescue: _Rescue | None = None  # the rescue now steering part of every batch
+    rescues: int = 0
+    rescue_seconds: float = 0.0
+    rescue_starts: list = dataclasses.field(default_factory=list)
+    best_goals: int = 0  # the most goals any node has reached so far
+    last_gain_it: int = 0  # the iteration that set best_goals (or ended a rescue)
+
+    @property
+    def tree(self) -> MotionTree:
+        return self.setup.tree
+
+
+def _result(s: _State, node: int = -1, reason: str = "") -> SearchResult:
+    """The search's result at any exit (`seconds` excludes the tour table)."""
+    return SearchResult(node >= 0, s.tree, node, s.it, len(s.groups), reason=reason,
+                        seconds=time.perf_counter() - s.t0 - s.tour_seconds,
+                        extensions=s.extensions, table=s.groups, rescues=s.rescues,
+                        rescue_seconds=s.rescue_seconds, tour_seconds=s.tour_seconds,
+                        rescue_starts=list(s.rescue_starts))
+
+
+def _select(s: _State):
+    """The next batch: (parents i64[B], targets f64[B,2], signs f32[B] or None).
+
+    The batch is shared among the heaviest groups in proportion to their weight; each
+    extension takes a random node of its group and a target near the group's waypoint
+    (anywhere, for a group whose guide sees no next goal), or with probability `explore` a
+    target near the node; the last `rescue_share` of the batch goes to the rescue. The chosen
+    groups are discounted.
+    """
+    cfg, groups, rng, tree = s.cfg, s.groups, s.setup.rng, s.tree
+    lo, hi = s.scene.bounds[:2], s.scene.bounds[2:]
+    B = cfg.batch
+    lw = groups.log_weight[: len(groups)]
+    m = min(len(lw), cfg.groups_per_iter)
+    top = np.argpartition(-lw, m - 1)[:m] if m < len(lw) else np.arange(len(lw))
+    share = np.exp(lw[top] - lw[top].max())
+    share /= share.sum()
+    n_r = round(B * cfg.rescue_share) if s.rescue is not None and s.rescue.size else 0
+    counts = rng.multinomial(B - n_r, share)
+    gid = np.repeat(top, counts)
+    pick = (rng.random(len(gid)) * groups.n_nodes[gid]).astype(np.int64)
+    parents = np.empty(B, dtype=np.int64)
+    parents[: len(gid)] = [groups.nodes[g][i] for g, i in zip(gid.tolist(), pick.tolist())]
+    goal = groups.first_goal[gid]
+    targets = np.empty((B, 2))
+    targets[: len(gid)] = (s.guide.waypoint(groups.region[gid], np.maximum(goal, 0))
+                           + _in_disc(rng, cfg.target_noise, len(gid)))
+    lost = np.flatnonzero(goal < 0)
+    if len(lost):
+        targets[lost] = rng.uniform(lo, hi, (len(lost), 2))
+    groups.log_weight[top] += counts * float(np.log(cfg.discount))
+    explore = rng.random(B) < cfg.explore
+    explore[B - n_r:] = False
+    n_exp = int(explore.sum())
+    if n_exp:
+        local = tree.states[parents[explore], :2] + _in_disc(rng, cfg.explore_radius, n_exp)
+        targets[explore] = np.clip(local, lo, hi)
+    signs = None
+    if n_r:
+        parents[B - n_r:], targets[B - n_r:], sign = s.rescue.pick(rng, n_r, tree)
+        signs = np.zeros(B, np.float32)
+        signs[B - n_r:] = sign
+    return parents, targets, signs
+
+
+def _extend(s: _State, parents, targets, signs):
+    """One batched extension of the tree (`extend_tree`): (ids, masks, steps)."""
+    su = s.setup
+    out = extend_tree(su.tree, s.sdf, su.robot, parents, targets, su.key, s.it, s.cfg.steer,
+                      s.cfg.max_steps, su.goals, signs)
+    s.it += 1
+    s.extensions += len(parents)
+    return out
+
+
+def _maybe_rescue(s: _State, ids: np.ndarray) -> None:
+    """Rescue bookkeeping after an extension: a new record of reached goals ends the
+    rescue; `rescue_after` iterations without one start (or keep) a rescue; a rescue whose
+    goal set got its goal ends; otherwise the rescue files the new nodes in its window.
+    Counted in iterations only, never on the clock, so that a seed gives one result."""
+    new_ids = ids[ids >= 0]
+    gained = int(np.bitwise_count(s.tree.reached[new_ids]).max(initial=0))
+    if gained > s.best_goals:
+        s.best_goals, s.last_gain_it, s.rescue = gained, s.it, None
+    elif s.it - s.last_gain_it >= s.cfg.rescue_after:
+        t = time.perf_counter()
+        started = _start_rescue(s)
+        if started is not None and started is not s.rescue:
+            s.rescues += 1
+            s.rescue_starts.append(s.it)
+        s.rescue, s.last_gain_it = started, s.it
+        s.rescue_seconds += time.perf_counter() - t
+    elif s.rescue is not None:
+        if s.rescue.done(s.tree.reached[new_ids]):
+            # Its goal set got its goal: the front moves on (not always to a new record
+            # count, since another goal set may be ahead).
+            s.rescue, s.last_gain_it = None, s.it
+        else:
+            s.rescue.add(s.tree, new_ids)
+
+
+def _start_rescue(s: _State) -> _Rescue | None:
+    """The rescue for the heaviest group's goal set and next goal (None when its guide
+    sees no next goal). The window goes where that goal set's nodes came closest to the
+    goal by the guide (the stuck front; the heaviest group itself may be a fresh one
+    elsewhere, its weight not yet discounted)."""
+    groups, guide, tree, cfg, scene = s.groups, s.guide, s.tree, s.cfg, s.scene
+    full = s.setup.full
+    n = len(groups)
+    top = int(np.argmax(groups.log_weight[:n]))
+    goal, unreached = int(groups.first_goal[top]), int(groups.unreached[top])
+    if goal < 0:
+        return None
+    same = np.flatnonzero((groups.unreached[:n] == unreached) & (groups.first_goal[:n] == goal))
+    closest = guide.start_costs(groups.region[same])[:, goal]
+    gid = int(same[np.argmin(closest)])
+    xy = tree.states[groups.nodes[gid][-200:], :2].astype(np.float64)
+    now = s.rescue
+    if (now is not None and now.unreached == unreached and now.lattice.goal == goal
+            and now.lattice.contains(xy.mean(axis=0, keepdims=True))[0]):
+        return now  # the same front: keep its lattice and nodes
+    c = xy.mean(axis=0)
+    g_lo, g_hi = scene.goals[goal, :2] - scene.goals[goal, 2:], scene.goals[goal, :2] + scene.goals[goal, 2:]
+    pts = [xy]
+    if np.linalg.norm(scene.goals[goal, :2] - c) <= cfg.rescue_goal_radius:
+        pts.append(np.stack([g_lo, g_hi]))
+    pts = np.concatenate(pts)
+    half = 0.5 * cfg.rescue_window
+    mid = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
+    w_lo = np.maximum(np.maximum(pts.min(axis=0) - cfg.rescue_margin, mid - half), scene.bounds[:2])
+    w_hi = np.minimum(np.minimum(pts.max(axis=0) + cfg.rescue_margin, mid + half), scene.bounds[2:])
+
+    def exit_cost(p):
+        return guide.start_costs(guide.region(p))[:, goal]
+
+    lattice = build_lattice(scene, s.sdf, s.robot, goal, (*w_lo, *w_hi), exit_cost)
+    res = _Rescue(lattice, unreached, full, cfg)
+    res.add(tree, np.flatnonzero((full & ~tree.reached[: tree.size]) == unreached))
+    return res
+
+
+def _update(s: _State, ids: np.ndarray, masks: np.ndarray, steps: np.ndarray) -> int:
+    """After an extension: the first new node that reached every goal (or -1, after
+    filing every `file_every`-th step and each extension's last into its group)."""
+    done = np.flatnonzero((masks == s.setup.full) & (ids >= 0))
+    if len(done):
+        return int(ids.reshape(-1)[done[0]])
+    k = np.arange(s.cfg.max_steps)[None, :]
+    file_mask = (ids >= 0) & (((k + 1) % s.cfg.file_every == 0) | (k == steps[:, None] - 1))
+    if file_mask.any():
+        s.groups.file(s.tree, ids[file_mask])
+    return -1
+
+
 def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start_state,
                    seed: int, time_limit: float, cfg: SearchConfig = SearchConfig(),
                    deadline: float | None = None) -> SearchResult:
-    """Run the grouped search until a node reaches every goal or time runs out."""
+    """Run the grouped search until a node reaches every goal or time runs out.
+
+    Args:
+        scene, sdf, robot: the problem (`sdf` = `scene_sdf(scene)`).
+        guide: any `Guide` (the roadmap's for DROMOS; MGMM's memory map).
+        start_state: f[dx] the root.
+        seed: the search draws from this seed's "search" stream and "device" key
+            (`planning/extend.py`), so the roadmap's draws never repeat in it.
+        time_limit: seconds from the call, unless `deadline` is given.
+        deadline: an absolute `time.perf_counter()` time to stop at (overrides time_limit).
+
+    Returns:
+        SearchResult. The clock only decides when the search stops (and, after
+        `UNREACHABLE_CHECK_S`, whether an unsolvable scene is reported early): a solved
+        result depends on the seed alone, whatever the machine's speed. The run ends at most
+        one iteration (a few ms), or one rescue lattice build, past the deadline.
+    """
     t0 = time.perf_counter()
     deadline = deadline if deadline is not None else t0 + time_limit
     setup = SearchSetup.start(scene, robot, start_state, seed)
-    rng, key, robot_dev, goals32, full, tree = (
-        setup.rng, setup.key, setup.robot, setup.goals, setup.full, setup.tree)
-    root_mask = int(tree.reached[0])
-    n_goals = scene.n_goals
+    tree, full = setup.tree, setup.full
+    # The exact tour table (or heuristic) over the guide's goal distances: timed apart.
     tours = make_tour_solver(guide.goal_distances())
-    lo, hi = scene.bounds[:2], scene.bounds[2:]
-    groups = _Groups(n_goals, guide, tours)
-
-    if root_mask == full:
-        return SearchResult(True, tree, 0, 0, 0, seconds=time.perf_counter() - t0)
-    groups.file(tree, np.array([0]))
-    B, K = cfg.batch, cfg.max_steps
+    s = _State(scene, sdf, robot, guide, cfg, setup, _Groups(scene.n_goals, guide, tours), t0,
+               tour_seconds=time.perf_counter() - t0,
+               rescue_on=robot.n_trailers == 0 and cfg.rescue_share > 0.0,
+               best_goals=int(np.bitwise_count(np.int64(tree.reached[0]))))
+    if int(tree.reached[0]) == full:
+        return _result(s, node=0)
+    s.groups.file(tree, np.array([0]))
     # A search still running after a second asks once whether a goal is provably out of
     # reach (world/reach.py, ~10 ms); the fast majority of runs never pays for it.
     check_at = t0 + UNREACHABLE_CHECK_S
-
-    def _result(node: int = -1, reason: str = "") -> SearchResult:
-        return SearchResult(node >= 0, tree, node, it, len(groups), reason=reason,
-                            seconds=time.perf_counter() - t0, extensions=extensions, table=groups,
-                            rescues=rescues, rescue_seconds=rescue_s)
-
-    log_discount = float(np.log(cfg.discount))
-    it = 0
-    extensions = 0
-    # The narrow-passage rescue (see SearchConfig), for robots the lattice covers.
-    rescue_on = robot.n_trailers == 0 and cfg.rescue_share > 0.0
-    rescue_now: _Rescue | None = None
-    rescues, rescue_s = 0, 0.0
-    best_goals = int(np.bitwise_count(np.int64(root_mask)))
-    last_gain_it = 0
-
-    def _start_rescue(lw) -> _Rescue | None:
-        # The goal set and next goal of the heaviest group; the window goes where that goal
-        # set's nodes came closest to the goal by the guide (the stuck front; the heaviest
-        # group itself may be a fresh one elsewhere, its weight not yet discounted).
-        top = int(np.argmax(lw))
-        goal, unreached = int(groups.first_goal[top]), int(groups.unreached[top])
-        if goal < 0:
-            return None
-        n = len(groups)
-        same = np.flatnonzero((groups.unreached[:n] == unreached) & (groups.first_goal[:n] == goal))
-        closest = guide.start_costs(groups.region[same])[:, goal]
-        gid = int(same[np.argmin(closest)])
-        xy = tree.states[groups.nodes[gid][-200:], :2].astype(np.float64)
-        if (rescue_now is not None and rescue_now.unreached == unreached
-                and rescue_now.lattice.goal == goal
-                and rescue_now.lattice.contains(xy.mean(axis=0, keepdims=True))[0]):
-            return rescue_now  # the same front: keep its lattice and nodes
-        c = xy.mean(axis=0)
-        g_lo, g_hi = scene.goals[goal, :2] - scene.goals[goal, 2:], scene.goals[goal, :2] + scene.goals[goal, 2:]
-        pts = [xy]
-        if np.linalg.norm(scene.goals[goal, :2] - c) <= cfg.rescue_goal_radius:
-            pts.append(np.stack([g_lo, g_hi]))
-        pts = np.concatenate(pts)
-        half = 0.5 * cfg.rescue_window
-        mid = 0.5 * (pts.min(axis=0) + pts.max(axis=0))
-        w_lo = np.maximum(np.maximum(pts.min(axis=0) - cfg.rescue_margin, mid - half), lo)
-        w_hi = np.minimum(np.minimum(pts.max(axis=0) + cfg.rescue_margin, mid + half), hi)
-
-        def exit_cost(p):
-            return guide.start_costs(guide.region(p))[:, goal]
-
-        lattice = build_lattice(scene, sdf, robot, goal, (*w_lo, *w_hi), exit_cost)
-        res = _Rescue(lattice, unreached, full, cfg)
-        res.add(tree, np.flatnonzero((full & ~tree.reached[: tree.size]) == unreached))
-        return res
     while time.perf_counter() < deadline:
         if check_at is not None and time.perf_counter() > check_at:
             check_at = None
             blocked = unreachable_goals(scene, sdf, robot)
             if blocked:
-                return _result(reason=f"unreachable_goal {blocked}")
-        lw = groups.log_weight[: len(groups)]
-        m = min(len(lw), cfg.groups_per_iter)
-        top = np.argpartition(-lw, m - 1)[:m] if m < len(lw) else np.arange(len(lw))
-        # Share the batch among the chosen groups in proportion to their weight; each
-        # extension takes a random node of its group and a target near the group's waypoint
-        # (anywhere, for a group whose guide sees no next goal).
-        share = np.exp(lw[top] - lw[top].max())
-        share /= share.sum()
-        n_r = round(B * cfg.rescue_share) if rescue_now is not None and rescue_now.size else 0
-        counts = rng.multinomial(B - n_r, share)
-        gid = np.repeat(top, counts)
-        pick = (rng.random(len(gid)) * groups.n_nodes[gid]).astype(np.int64)
-        parents = np.empty(B, dtype=np.int64)
-        parents[: len(gid)] = [groups.nodes[g][i] for g, i in zip(gid.tolist(), pick.tolist())]
-        goal = groups.first_goal[gid]
-        targets = np.empty((B, 2))
-        targets[: len(gid)] = (guide.waypoint(groups.region[gid], np.maximum(goal, 0))
-                               + _in_disc(rng, cfg.target_noise, len(gid)))
-        lost = np.flatnonzero(goal < 0)
-        if len(lost):
-            targets[lost] = rng.uniform(lo, hi, (len(lost), 2))
-        groups.log_weight[top] += counts * log_discount
-        explore = rng.random(B) < cfg.explore
-        explore[B - n_r:] = False
-        n_exp = int(explore.sum())
-        if n_exp:
-            local = tree.states[parents[explore], :2] + _in_disc(rng, cfg.explore_radius, n_exp)
-            targets[explore] = np.clip(local, lo, hi)
-        signs = None
-        if n_r:
-            parents[B - n_r:], targets[B - n_r:], sign = rescue_now.pick(rng, n_r, tree)
-            signs = np.zeros(B, np.float32)
-            signs[B - n_r:] = sign
-        ids, masks, steps = extend_tree(tree, sdf, robot_dev, parents, targets, key, it,
-                                        cfg.steer, K, goals32, signs)
-        it += 1
-        extensions += B
-        if rescue_on:
-            now = time.perf_counter()
-            new_ids = ids[ids >= 0]
-            gained = int(np.bitwise_count(tree.reached[new_ids]).max(initial=0))
-            if gained > best_goals:
-                best_goals, last_gain_it, rescue_now = gained, it, None
-            elif it - last_gain_it >= cfg.rescue_after and deadline - now > 1.5:
-                started = _start_rescue(lw)
-                rescues += started is not None and started is not rescue_now
-                rescue_now, last_gain_it = started, it
-                rescue_s += time.perf_counter() - now
-            elif rescue_now is not None:
-                if rescue_now.done(tree.reached[new_ids]):
-                    # Its goal set got its goal: the front moves on (not always to a new
-                    # record count, since another goal set may be ahead).
-                    rescue_now, last_gain_it = None, it
-                else:
-                    rescue_now.add(tree, new_ids)
-        done = np.flatnonzero((masks == full) & (ids >= 0))
-        if len(done):
-            return _result(node=int(ids.reshape(-1)[done[0]]))
-        k = np.arange(K)[None, :]
-        file_mask = (ids >= 0) & (((k + 1) % cfg.file_every == 0) | (k == steps[:, None] - 1))
-        if file_mask.any():
-            groups.file(tree, ids[file_mask])
-    return _result(reason="time_limit")
+                return _result(s, reason=f"unreachable_goal {blocked}")
+        ids, masks, steps = _extend(s, *_select(s))
+        if s.rescue_on:
+            _maybe_rescue(s, ids)
+        node = _update(s, ids, masks, steps)
+        if node >= 0:
+            return _result(s, node=node)
+    return _result(s, reason="time_limit")
+
 
 __all__ = ["Guide", "RoadmapGuide", "SearchConfig", "SearchResult", "SearchSetup", "extend_tree",
            "grouped_search"]
