@@ -68,6 +68,7 @@ DEFAULT_DPI = 100
 DEFAULT_MAX_SEGMENTS = 30_000
 LAYERS = ("tree", "roadmap", "tour", "trajectory")
 _THIN_BLOCK = 32  # segments kept together when a picture is thinned by sampling
+_PRESAMPLE = 4  # beyond this many times max_segments, sample before deduplicating
 _N_FOOTPRINTS = 20  # footprints drawn along a trajectory when `every` is not given
 _AXES_RECT = (0.07, 0.1, 0.9, 0.83)  # room below for the legend, above for the title
 
@@ -113,6 +114,10 @@ def thin_segments(segs, pixel: float, max_segments: int = DEFAULT_MAX_SEGMENTS,
     s = np.asarray(segs, dtype=np.float64).reshape(-1, 2, 2)
     if len(s) == 0 or not pixel > 0:
         return s[:max_segments]
+    if len(s) > _PRESAMPLE * max_segments:
+        # Far more than will be kept: sample runs first, so the snapping and the
+        # deduplication below work on a few times the kept count, not on all of it.
+        s = s[_sample_runs(len(s), _PRESAMPLE * max_segments, seed + 1)]
     q = np.floor(s / pixel).astype(np.int64)  # [M, 2, 2] pixel indices
     moved = np.any(q[:, 0] != q[:, 1], axis=1)
     q = q[moved]
@@ -132,16 +137,21 @@ def thin_segments(segs, pixel: float, max_segments: int = DEFAULT_MAX_SEGMENTS,
         _, first = np.unique(np.stack([a, b], axis=1), axis=0, return_index=True)
     q = q[np.sort(first)]
     if len(q) > max_segments:
-        # Keep whole runs of consecutive segments: a tree's chains are stored contiguously,
-        # so the picture shows fewer but unbroken motions instead of scattered dashes.
-        n_blocks = -(-len(q) // _THIN_BLOCK)
-        take = max(1, max_segments // _THIN_BLOCK)
-        blocks = np.random.default_rng(seed).choice(n_blocks, size=min(take, n_blocks),
-                                                    replace=False)
-        mask = np.zeros(n_blocks, dtype=bool)
-        mask[blocks] = True
-        q = q[mask[np.arange(len(q)) // _THIN_BLOCK]][:max_segments]
+        q = q[_sample_runs(len(q), max_segments, seed)]
     return (q + lo + 0.5) * pixel
+
+
+def _sample_runs(n: int, k: int, seed: int) -> np.ndarray:
+    """Sorted indices of at most k of n items, in whole runs of `_THIN_BLOCK` consecutive ones.
+
+    A tree's chains are stored contiguously, so a picture thinned this way shows fewer but
+    unbroken motions instead of scattered dashes.
+    """
+    n_blocks = -(-n // _THIN_BLOCK)
+    take = min(max(1, k // _THIN_BLOCK), n_blocks)
+    mask = np.zeros(n_blocks, dtype=bool)
+    mask[np.random.default_rng(seed).choice(n_blocks, size=take, replace=False)] = True
+    return np.flatnonzero(mask[np.arange(n) // _THIN_BLOCK])[:k]
 
 
 def join_segments(segs) -> list[np.ndarray]:
@@ -542,5 +552,8 @@ def render(path, scene, robot=None, tree=None, roadmap=None, trajectory=None, to
                     tour=tour, title=title, dpi=dpi, size_in=size_in, every=every,
                     layers=layers, legend=legend, max_segments=max_segments)
     with atomic_open(path, "wb") as fh:
-        fig.savefig(fh, format="png", dpi=dpi, facecolor="white")
+        # zlib level 1: a dense tree picture saves in about half the time of the default 6,
+        # and the files come out about as small (measured on 1000 px tree pictures).
+        fig.savefig(fh, format="png", dpi=dpi, facecolor="white",
+                    pil_kwargs={"compress_level": 1})
     return path
