@@ -57,6 +57,7 @@ import dataclasses
 import os
 import time
 import traceback
+import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 
@@ -491,7 +492,12 @@ def _map_ray(fn, tasks: Sequence, workers, timeout_s, ray_address, compilation_c
         kwargs = {"include_dashboard": False}
         if ray_address is None:
             kwargs["num_cpus"] = workers or len(available_cores())
-        ray.init(address=ray_address, **kwargs)
+        with warnings.catch_warnings():
+            # Ray starts its processes with subprocess (fork + exec at once), which jax's
+            # fork warning cannot tell from a bare fork.
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
+                                    category=RuntimeWarning)
+            ray.init(address=ray_address, **kwargs)
         started_here = True
     actor_cls = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_RayWorker)
     slots = max(1, int(ray.cluster_resources().get("CPU", 1)))

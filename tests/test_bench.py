@@ -359,3 +359,20 @@ def test_spawned_workers_are_pinned_and_count_cold_runs(scenes, tmp_path):
     cold = [(r["worker"], r["robot"]) for r in rows if r["warm"] == "0"]
     assert len(set(cold)) == len(cold)
     assert set(cold) == {(r["worker"], r["robot"]) for r in rows}
+
+
+@pytest.mark.slow
+def test_ray_executor_writes_the_same_rows(scenes, results, tmp_path):
+    """`--executor ray` (a local Ray started by the bench): the rows of the process run."""
+    pytest.importorskip("ray", reason='Ray is not installed (pip install -e ".[ray]")')
+    out = tmp_path / "ray.csv"
+    argv = _argv(scenes, out, "--no-summary")
+    argv = [a for a in argv if a != "--no-pin"] + ["--executor", "ray"]
+    assert bench.main(argv) == 0
+
+    def same(path):
+        return {(r["scene"], r["solved"], r["reason"], r["error"].split(":")[0],
+                 r["time_limit"]) for r in _rows(path)}
+
+    assert same(out) == same(results)
+    assert {r["worker"] for r in _rows(out)} <= {str(c) for c in available_cores()}
