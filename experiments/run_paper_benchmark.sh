@@ -7,10 +7,12 @@
 # published C++ result of the same instance (published_solved/length/time).
 #
 #   experiments/run_paper_benchmark.sh [extra bench options, e.g. --workers 1]
+#   experiments/run_paper_benchmark.sh --executor ray [--ray-address auto]   # on Ray
 #
-# Runs one worker pinned per core (python -m mgmm_jax.bench, docs/performance.md). Interrupt
-# it any time: running it again resumes (done runs are skipped). The summary table is printed
-# at the end; `python -m mgmm_jax.bench --summary-only results/paper_benchmark.csv` prints it
+# Runs one worker pinned per core (python -m mgmm_jax.bench, docs/performance.md), or Ray
+# workers with --executor ray. Options given here come after the defaults below and win
+# (e.g. --instances 100-109 for a short run). Interrupt it any time: running it again resumes
+# (done runs are skipped, crashed runs run again). The summary table is printed at the end; `python -m mgmm_jax.bench --summary-only results/paper_benchmark.csv` prints it
 # again. Environment: PAPER_INSTANCES (default ../shared/data/paper-instances), OUT,
 # SEEDS (default 0; e.g. "0-4"), TIME_LIMIT (default 10), MGMM_JAX_CACHE (compilation cache).
 set -euo pipefail
