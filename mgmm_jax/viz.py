@@ -28,7 +28,8 @@ when `plan` stopped before searching, e.g. at a goal it proved unreachable):
 as one `LineCollection` thinned to what the picture can show (`thin_segments`): endpoints
 snapped to the pixel grid, segments within one pixel dropped, repeats removed, and at most
 `max_segments` kept, consecutive ones joined into polylines. A 600k-node tree draws in
-1-2 s on the 2-core development machine (it took 14 s as 600k separate segments).
+about 0.5 s at 1000 pixels on the 2-core development machine (7 s as 600k separate segments,
+measured in the same run).
 
 Layers (the `layers` argument, a comma string or a list): ``tree``, ``roadmap``, ``tour``,
 ``trajectory``; the scene itself (bounds, obstacles, goals, start) is always drawn. A legend
