@@ -5,6 +5,7 @@ import pytest
 from conftest import EXAMPLES
 
 import mgmm_jax as mg
+from mgmm_jax.errors import RobotError
 from mgmm_jax.planning.lattice import build_lattice
 from mgmm_jax.planning.roadmap import build_roadmap
 from mgmm_jax.planning.search import RoadmapGuide, SearchConfig, grouped_search
@@ -83,7 +84,7 @@ def test_targets_are_far_enough_to_move_and_signed():
 
 def test_lattice_is_for_robots_without_trailers():
     scene = doorway_scene(1.3)
-    with pytest.raises(ValueError, match="without trailers"):
+    with pytest.raises(RobotError, match="without trailers only, not the snake"):
         build_lattice(scene, scene_sdf(scene), mg.make_robot("snake"), 0, (6, 2, 14, 10))
 
 

@@ -163,3 +163,16 @@ def test_chunked_batch_matches_single_scan(maze_scene):
         part = steer_batch(sdf, robot, s[half], t[half], keys[half], SteerConfig(), 10)
         for x, y in zip(whole, part):
             np.testing.assert_array_equal(np.asarray(x)[half], np.asarray(y))
+
+
+def test_bad_input_raises_planning_errors(maze_scene):
+    from mgmm_jax.errors import MgmmError, PlanningError
+
+    robot = mg.make_robot("car")
+    s, t = valid_starts(maze_scene, robot, 4, 8)
+    with pytest.raises(PlanningError, match="4 states but 3 targets"):
+        mg.steer(maze_scene, robot, s, t[:3])
+    with pytest.raises(PlanningError, match="32 goals"):
+        pad_goals(np.ones((32, 4)))
+    assert issubclass(PlanningError, MgmmError)
+    assert pad_goals(np.ones((17, 4))).shape == (31, 4)

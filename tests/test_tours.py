@@ -7,6 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from mgmm_jax.errors import MgmmError, TourError
 from mgmm_jax.planning import tours
 from mgmm_jax.planning.tours import (
     EXACT_MAX_GOALS,
@@ -156,23 +157,29 @@ def test_vectorized_costs_match_scalar():
 
 def test_bad_masks_and_shapes_refused():
     table = TourTable.build(np.ones((3, 3)))
-    with pytest.raises(ValueError):
+    with pytest.raises(TourError):
         table.cost(np.zeros(3), 0b1000)
-    with pytest.raises(ValueError):
+    with pytest.raises(TourError):
         table.cost(np.zeros(3), -1)
-    with pytest.raises(ValueError):
+    with pytest.raises(TourError):
         table.costs(np.zeros((2, 3)), np.array([1, 8]))
-    with pytest.raises(ValueError):
+    with pytest.raises(TourError):
         table.cost(np.zeros(4), 0b1)
-    with pytest.raises(ValueError):
+    with pytest.raises(TourError):
         TourTable.build(np.ones((2, 3)))
-    with pytest.raises(ValueError):
+    with pytest.raises(TourError):
         TourTable.build(np.array([[0.0, np.nan], [1.0, 0.0]]))
+
+
+def test_tour_errors_are_mgmm_errors():
+    assert issubclass(TourError, MgmmError)
+    with pytest.raises(MgmmError, match=r"shape \(2, 3\)"):
+        make_tour_solver(np.ones((2, 3)))
 
 
 def test_too_many_goals_refused():
     g = MAX_TABLE_GOALS + 1
-    with pytest.raises(ValueError, match=f"G={g}"):
+    with pytest.raises(TourError, match=f"G={g}"):
         TourTable.build(np.ones((g, g)))
 
 
@@ -203,7 +210,7 @@ def test_heuristic_asymmetric_valid_and_not_worse_than_construction():
         assert sorted(order) == goals and sorted(nn_order) == goals
         assert cost == pytest.approx(tour_cost(order, c, d))
         assert cost <= nn_cost + 1e-9
-    with pytest.raises(ValueError):
+    with pytest.raises(TourError, match="distinct"):
         heuristic_tour(c, d, [0, 0])
 
 
