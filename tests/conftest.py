@@ -46,15 +46,17 @@ WARM_SCENE = EXAMPLES / "random-4-000.json"
 
 @pytest.fixture(scope="session")
 def warm_plan():
-    """`warm_plan(planner, robot)`: a solution of random-4-000 (seed 0, 20 s limit), planned
-    once per (planner, robot) in the session. Tests that count successes call it first, so
-    that the kernels' compilation (seconds, cold) is never inside a measured run."""
+    """`warm_plan(planner, robot)`: a solution of random-4-000 (seed 0), planned once per
+    (planner, robot) in the session. Tests that count successes call it first, so that the
+    kernels' compilation is never inside a counted run. The limit is long (120 s) because
+    this run may compile inside it: ~10-25 s on a loaded 2-core machine, ~1 s of planning;
+    the solution does not depend on the limit (only on the seed)."""
     cache = {}
 
     def get(planner: str = "dromos", robot: str = "car"):
         if (planner, robot) not in cache:
             cache[planner, robot] = mg.plan(mg.load_scene(WARM_SCENE), robot=robot,
-                                            planner=planner, seed=0, time_limit=20.0)
+                                            planner=planner, seed=0, time_limit=120.0)
         return cache[planner, robot]
 
     return get
