@@ -27,9 +27,9 @@ def scenes(published_root, example_scenes):
     return out
 
 
-def _plan_without_compiling(scene, robot, planner):
+def _plan_without_compiling(scene, robot, planner, time_limit=10.0):
     with compile_log() as log:
-        sol = mg.plan(scene, robot, planner, seed=1, time_limit=10.0)
+        sol = mg.plan(scene, robot, planner, seed=1, time_limit=time_limit)
     assert not log.compiles, (f"{scene.name} {robot} {planner}: a warm process compiled "
                               f"for a new scene:\n{log.describe()}")
     return sol
@@ -72,7 +72,8 @@ def test_warm_car_process_compiles_nothing_for_new_scenes(scenes):
     warm_kernels("car", ("dromos", "sequential-rrt"))
     solved = 0
     for scene in scenes.values():
-        solved += _plan_without_compiling(scene, "car", "dromos").solved
+        # A generous limit: the count below must not depend on the machine's load.
+        solved += _plan_without_compiling(scene, "car", "dromos", time_limit=60.0).solved
     # Not a success test, but a run that stops early would skip kernels (verification).
     assert solved >= len(scenes) - 1
     for name in ("random-4-000", "maze-9-1", "curve-9-1"):
