@@ -88,6 +88,8 @@ def test_one_row_per_run_with_the_formats_columns(results):
     assert ok["solved"] == "1" and ok["reason"] == "" and float(ok["length"]) > 0
     assert float(ok["time_sdf"]) > 0 and int(ok["iterations"]) > 0
     assert float(ok["time_load"]) > 0 and float(ok["runtime_s"]) >= float(ok["time_load"])
+    if ok["warm"] == "0":  # this process's first plan of (dromos, car): compiled before it
+        assert float(ok["compile_s"]) > 0
     bad = rows["invalid-start"]
     assert (bad["solved"], bad["reason"], bad["length"], bad["goals"]) == ("0", "refused", "",
                                                                            "3")
@@ -164,21 +166,22 @@ def test_a_crashed_run_is_a_row_and_runs_again_on_resume(scenes, tmp_path, monke
 
 
 def test_a_run_that_hangs_is_killed_and_the_others_still_run(scenes, tmp_path):
-    """A scene 'file' that is a named pipe nobody writes: reading it blocks for ever."""
+    """A scene 'file' that is a named pipe nobody writes: reading it blocks for ever. The
+    other runs read a broken file (fast, no compilation: the test needs no timing)."""
     fifo = tmp_path / "hangs.json"
     os.mkfifo(fifo)
-    good = bench.Task("random-4-000", "car", "dromos", 0, str(scenes / "b-invalid.json"),
-                      None, (("scene", "invalid-start"),))
+    broken = bench.Task("c-broken", "car", "dromos", 0, str(scenes / "c-broken.json"), None,
+                        (("scene", "c-broken"),))
     hung = bench.Task("hangs", "car", "dromos", 0, str(fifo), None, (("scene", "hangs"),))
-    tasks = [hung, good, good]
+    tasks = [hung, broken, broken, broken]
     got = list(bench.run_tasks(tasks, 5.0, workers=2, hang_s=3.0))
-    assert len(got) == 3
+    assert len(got) == 4
     by_scene = {}
     for task, row, _tb in got:
         by_scene.setdefault(task.scene, []).append(row)
     (row,) = by_scene["hangs"]
     assert (row["reason"], row["error"], row["solved"]) == ("crashed", "timeout after 3 s", 0)
-    assert [r["reason"] for r in by_scene["random-4-000"]] == ["refused", "refused"]
+    assert [r["reason"] for r in by_scene["c-broken"]] == ["scene_error"] * 3
 
 
 def test_results_file_drops_bad_lines_and_updates_columns(tmp_path):

@@ -76,6 +76,10 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--hang-timeout", type=float, metavar="S",
                      help="kill a run that has not answered after S seconds (its row: reason "
                           f"crashed); default: the time limit + {HANG_GRACE_S:g}")
+    run.add_argument("--no-warmup", action="store_true",
+                     help="do not compile the kernels before a worker's first run of a "
+                          "(planner, robot): that run then compiles inside its time limit "
+                          "(by default the compilation is timed apart, column compile_s)")
     run.add_argument("--no-pin", action="store_true",
                      help="do not pin to cores (only with --workers 1)")
     out = ap.add_argument_group("output")
@@ -191,7 +195,8 @@ def bench(args, log=None) -> int:
                 for task, row, tb in run_tasks(todo, args.time_limit, executor=args.executor,
                                                workers=workers, pin=not args.no_pin,
                                                ray_address=args.ray_address,
-                                               hang_s=args.hang_timeout):
+                                               hang_s=args.hang_timeout,
+                                               warmup=not args.no_warmup):
                     out.append(row)
                     if row["reason"] == CRASHED:
                         crashed += 1

@@ -19,21 +19,25 @@ from mgmm_jax.bench.results import (
 from mgmm_jax.bench.tasks import Task
 from mgmm_jax.executor import error_line, map_tasks
 
-# A run gets its time limit plus this before the executor kills it as hung: a cold run
-# compiles kernels, which `plan` may do outside the limit.
+# A run gets its time limit plus this before the executor kills it as hung: a worker's first
+# run of a (planner, robot) compiles the kernels first (5-60 s).
 HANG_GRACE_S = 300.0
 
-# (planner, robot) pairs this process has planned with: the first run of each compiles the
-# kernels (`warm` 0), later ones find them compiled (`warm` 1).
+# (planner, robot) pairs this process has planned with: its first run of each is `warm` 0
+# (the kernels were compiled by the warm-up just before it, or inside it with no warm-up).
 _PLANNED: set = set()
+# (planner, robot) pairs whose kernels this process compiled before any run's clock started.
+_WARMED: set = set()
 
 
 @dataclasses.dataclass(frozen=True)
 class Job:
-    """What a worker gets: the task and the run's time limit."""
+    """What a worker gets: the task, the run's time limit, and whether to compile the
+    kernels (`mgmm_jax.warmup.warm_kernels`) before the first run of a (planner, robot)."""
 
     task: Task
     time_limit: float
+    warmup: bool = True
 
 
 def _core() -> int | str:
@@ -45,7 +49,8 @@ def run_task(job: Job) -> dict:
     """The measured fields of one run (the parent adds `task.static`).
 
     The scene is read inside the run, as `plan` does with a path (the paper's runtime
-    includes it). A scene that does not load and a scene the planner refuses (a start
+    includes it). Before the first run of a (planner, robot) in this process the kernels
+    are compiled outside the clock (`compile_s`), unless `job.warmup` is False. A scene that does not load and a scene the planner refuses (a start
     invalid for the robot, ...) are rows with `error` set; any other exception propagates (the executor reports it).
     """
     import mgmm_jax as mg
@@ -69,6 +74,12 @@ def run_task(job: Job) -> dict:
     if t_load >= limit:
         row.update(solved=0, reason=TIME_LIMIT, runtime_s=fmt(t_load))
         return row
+    compile_s = None
+    if job.warmup and combo not in _WARMED:
+        from mgmm_jax.warmup import warm_kernels
+
+        compile_s = warm_kernels(task.robot, (task.planner,)).seconds
+        _WARMED.add(combo)
     try:
         sol = mg.plan(scene, task.robot, task.planner, task.seed, limit - t_load)
     except mg.PlanningError as exc:
@@ -82,6 +93,8 @@ def run_task(job: Job) -> dict:
     for c in STAT_COLUMNS:
         if c in sol.stats:
             row[c] = fmt(sol.stats[c])
+    if compile_s is not None:
+        row["compile_s"] = fmt(compile_s)
     return row
 
 
@@ -93,15 +106,16 @@ def task_row(task: Task, fields: dict) -> dict:
 
 def run_tasks(tasks: list[Task], time_limit: float, *, executor: str = "process",
               workers: int | None = None, pin: bool = True, ray_address: str | None = None,
-              hang_s: float | None = None) -> Iterator[tuple[Task, dict, str]]:
+              hang_s: float | None = None,
+              warmup: bool = True) -> Iterator[tuple[Task, dict, str]]:
     """(task, row, traceback) per finished run, in completion order.
 
-    A run whose worker raised, died or hung past `hang_s` (default: the time limit +
+    `warmup`: see `Job`. A run whose worker raised, died or hung past `hang_s` (default: the time limit +
     HANG_GRACE_S) is a row too: reason "crashed", the message in `error`, and the
     traceback (if any) as the third item, for the log.
     """
     hang_s = time_limit + HANG_GRACE_S if hang_s is None else hang_s
-    jobs = [Job(t, time_limit) for t in tasks]
+    jobs = [Job(t, time_limit, warmup) for t in tasks]
     for out in map_tasks(run_task, jobs, executor=executor, workers=workers, timeout_s=hang_s,
                          ray_address=ray_address, pin=pin):
         task = tasks[out.index]

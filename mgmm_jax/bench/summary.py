@@ -134,6 +134,7 @@ def summarize(path) -> str:
                "Times (s) over warm runs (not a worker's first run of its (planner, robot)): "
                "time warm: median over all, time solved: median over solved runs, trimmed: "
                "mean without the fastest and slowest 25 % (the seed paper's statistic), q1/q3: "
-               "quartiles; time cold: median over first runs; stages: medians. pub: the "
-               "published C++ results (car, Ryzen 9 5900X) on the same instances.")]
+               "quartiles; time cold: median over first runs (their kernels compiled just "
+               "before, in compile_s, unless --no-warmup); stages: medians. pub: the published "
+               "C++ results (car, Ryzen 9 5900X) on the same instances.")]
     return "\n".join(lines)
