@@ -51,8 +51,8 @@ def _layers(robot):
     traj[:, 5:] = np.pi / 4
     solution = types.SimpleNamespace(states=traj, goal_reached_at=[30, 59])
     tour = np.array([[3.0, 3.0], [3.0, 10.0], [10.0, 17.0], [18.0, 2.0]])
-    return dict(tree=(tree_states, parent), roadmap=(verts, edges), trajectory=solution,
-                tour=tour)
+    return {"tree": (tree_states, parent), "roadmap": (verts, edges), "trajectory": solution,
+                "tour": tour}
 
 
 def _pixel(fig_ax, x, y, height):
@@ -60,7 +60,7 @@ def _pixel(fig_ax, x, y, height):
     fig, ax = fig_ax
     fig.canvas.draw()
     px, py = ax.transData.transform((x, y))
-    return int(round(height - py)), int(round(px))
+    return round(height - py), round(px)
 
 
 @pytest.mark.parametrize("robot_name", ["car", "snake"])
@@ -157,7 +157,7 @@ def test_render_in_threads(tmp_path):
     def work(k):
         try:
             viz.render(tmp_path / f"t{k}.png", scene, robot, dpi=30, **_layers(robot))
-        except Exception as exc:  # pragma: no cover - reported below
+        except Exception as exc:  # noqa: BLE001 - reported below
             errors.append(exc)
 
     threads = [threading.Thread(target=work, args=(k,)) for k in range(4)]
@@ -319,11 +319,11 @@ def test_matplotlib_is_imported_lazily():
     assert run.stdout.strip() == "False"
 
 
-def test_plan_cli_refuses_an_unknown_layer(capsys):
-    import importlib
-
-    plan_cli = importlib.import_module("mgmm_jax.plan")  # mgmm_jax.plan is also the function
-
-    assert plan_cli.main(["--layers", "tree,shelves", "--png", "x.png", "--all-cores"]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "--layers: unknown layer 'shelves'" in err
+def test_plan_cli_refuses_an_unknown_layer():
+    # In a subprocess: importing the module mgmm_jax.plan here would rebind the package
+    # attribute `mgmm_jax.plan` (the function) to the module for every later test.
+    run = subprocess.run([sys.executable, "-m", "mgmm_jax.plan", "--layers", "tree,shelves",
+                          "--png", "x.png", "--all-cores"],
+                         capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.count("\n") == 1 and "--layers: unknown layer 'shelves'" in run.stderr
