@@ -51,6 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
 
 from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import EnvExperiences, cell_pairs, cell_points, parse_cell, shard_path
@@ -70,8 +71,10 @@ try:  # H1's refactor moves the guide next to the roadmap; either home works.
 except ImportError:  # pragma: no cover
     from mgmm_jax.planning.search import RoadmapGuide
 
-METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH = 0, 1, 2
-METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search"}
+METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_PREFIX = 0, 1, 2, 3
+METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search",
+                METHOD_PREFIX: "prefix+rollout"}
+METHOD_GAVE_UP = 255  # internal: the search failed too (recorded as METHOD_FAILED)
 POINT_TOL = 1e-3  # metres: a scene's start/goal centre "is" a cell point within this
 GOAL_HALF = 1.0  # half side of a point's goal square when a scene gives none
 BOUND_TOL = 1e-6
@@ -97,6 +100,13 @@ class ExperienceConfig:
             `arrive` below the goal square's half side, so a car aimed at b's centre
             always enters the square before it stops).
         margin: tracking margin (m) of `drivable_clearance`.
+        replicas: (first driving direction, lookahead m) of each car a pair sends along its
+            path in the one batched rollout; the pair keeps the shortest that arrives. A
+            car that starts backward starts with its rear toward the path: some hairpins
+            and gaps are taken only that way.
+        prefix_rounds, prefix_tol, prefix_gain, prefix_detour: rounds of continuing the pairs left from a
+            solved same-source trajectory (see `_continue_pairs`), each followed by one
+            fallback search per source point.
         search: the fallback grouped search; search_time (s) per pair.
     """
 
@@ -111,6 +121,11 @@ class ExperienceConfig:
     rewind: int = 15
     retry_noise: float = 1.0
     margin: float = 0.02
+    replicas: tuple = ((1.0, 3.0), (-1.0, 3.0), (1.0, 1.5), (-1.0, 1.5))
+    prefix_rounds: int = 3
+    prefix_tol: float = 0.5
+    prefix_gain: float = 3.0
+    prefix_detour: float = 1.2
     steer: SteerConfig = SteerConfig(arrive=0.5, slow_clearance=0.2, jitter=0.05, reverse=0.0)
     search: SearchConfig = SearchConfig()
     search_time: float = 3.0
@@ -294,9 +309,16 @@ def _pair_polylines(rm: Roadmap, pairs: np.ndarray):
     return ref, lines
 
 
+def _join(chunks: list, dx: int):
+    """One car's steps (states f32[T,dx], controls f32[T,2], dt f32[T]) from its chunks."""
+    if not chunks:
+        return np.zeros((0, dx), np.float32), np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+    return tuple(np.concatenate([c[i] for c in chunks]) for i in range(3))
+
+
 def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_index: np.ndarray,
             squares: np.ndarray, key, cfg: ExperienceConfig = ExperienceConfig(),
-            rng: np.random.Generator | None = None):
+            rng: np.random.Generator | None = None, signs=None, lookahead=None):
     """Drive every pair's car along its path in one kernel call per iteration.
 
     A car that gets stuck (a hairpin it cannot take forward, a gap it came at too fast) is
@@ -310,6 +332,8 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
         goal_index: i64[M] the goal square each car must enter (row of `squares`).
         squares: f64[P,4] goal squares (P <= 16).
         key: PRNG key (the kernel's jitter); rng: the host's draws (retry targets).
+        signs: optional f[M] each car's first driving direction (+1 forward, -1 backward;
+            default forward); lookahead: optional f[M] metres (default `cfg.lookahead`).
 
     Returns:
         (arrived bool[M], list of M (states f64[T+1,dx], controls f64[T,2], dt f64[T])),
@@ -321,7 +345,8 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
     n_pts = np.array([len(p) for p in pts])
     padded = np.stack([np.concatenate([p, np.repeat(p[-1:], n_pts.max() - len(p), 0)])
                        for p in pts])  # [M, N, 2]
-    ahead = int(round(cfg.lookahead / cfg.spacing))
+    look = np.full(m, cfg.lookahead) if lookahead is None else np.asarray(lookahead, float)
+    ahead = np.rint(look / cfg.spacing).astype(np.int64)
     win = int(round(cfg.window / cfg.spacing))
     goals = jnp.asarray(pad_goals(squares))
     robot_dev = robot.to_device()
@@ -330,14 +355,14 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
     best = np.zeros(m, np.int64)
     since = np.zeros(m, np.int64)
     retries = np.zeros(m, np.int64)
-    sign = np.ones(m, np.float32)  # driving direction: +1 forward, -1 backward
+    # Driving direction: +1 forward, -1 backward.
+    sign = np.ones(m, np.float32) if signs is None else np.asarray(signs, np.float32).copy()
     noisy = np.zeros(m, bool)  # targets perturbed (after a retry)
     active = np.ones(m, bool)
     arrived = np.zeros(m, bool)
-    # Per car: its steps so far (states after each step, controls, durations).
-    traj_s = [np.zeros((0, robot.dx), np.float32) for _ in range(m)]
-    traj_u = [np.zeros((0, 2), np.float32) for _ in range(m)]
-    traj_dt = [np.zeros(0, np.float32) for _ in range(m)]
+    # Per car: its steps so far, one (states after each step, controls, durations) chunk
+    # per iteration (joined at the end, or when the car is rewound).
+    chunks: list[list] = [[] for _ in range(m)]
     bit = np.int64(1) << goal_index.astype(np.int64)
     for it in range(cfg.max_iters):
         idx = np.flatnonzero(active)
@@ -347,14 +372,16 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
         cand = np.minimum(progress[idx, None] + np.arange(win + 1)[None, :], n_pts[idx, None] - 1)
         d = np.linalg.norm(padded[idx[:, None], cand] - state[idx, None, :2], axis=-1)
         progress[idx] = cand[np.arange(len(idx)), d.argmin(axis=1)]
-        at = np.minimum(progress[idx] + ahead, n_pts[idx] - 1)
+        at = np.minimum(progress[idx] + ahead[idx], n_pts[idx] - 1)
         tgt = padded[idx, at]
         shake = noisy[idx] & (at < n_pts[idx] - 1)
         if shake.any():
             r = cfg.retry_noise * np.sqrt(rng.random(int(shake.sum())))
             a = rng.uniform(0.0, 2.0 * np.pi, len(r))
             tgt[shake] += np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
-        b = _bucket(m)  # one shape for the whole rollout: one compile per process and cell
+        # Two shapes per rollout (all cars; a quarter once most are home): two compiles per
+        # process and cell, and the stragglers do not pay for the finished cars.
+        b = _bucket(m) if len(idx) > _bucket(m) // 4 else max(_bucket(m) // 4, 16)
         st = np.zeros((b, robot.dx), np.float32)
         tg = np.zeros((b, 2), np.float32)
         sg = np.ones(b, np.float32)
@@ -372,9 +399,7 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
                 n = int(inside[0]) + 1
                 arrived[p], active[p] = True, False
             if n:
-                traj_s[p] = np.concatenate([traj_s[p], states[j, 1:n + 1]])
-                traj_u[p] = np.concatenate([traj_u[p], controls[j, :n]])
-                traj_dt[p] = np.concatenate([traj_dt[p], dts[j, :n]])
+                chunks[p].append((states[j, 1:n + 1], controls[j, :n], dts[j, :n]))
                 state[p] = states[j, n]
         grew = progress[idx] > best[idx]
         best[idx] = np.maximum(best[idx], progress[idx])
@@ -387,17 +412,19 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
                 active[p] = False
                 continue
             retries[p] += 1
-            keep = max(len(traj_u[p]) - cfg.rewind, 0)
-            traj_s[p], traj_u[p], traj_dt[p] = traj_s[p][:keep], traj_u[p][:keep], traj_dt[p][:keep]
-            state[p] = traj_s[p][-1] if keep else starts[p]
+            ts, tu, tdt = _join(chunks[p], robot.dx)
+            keep = max(len(tu) - cfg.rewind, 0)
+            chunks[p] = [(ts[:keep], tu[:keep], tdt[:keep])]
+            state[p] = ts[keep - 1] if keep else starts[p]
             sign[p], noisy[p], since[p] = -sign[p], True, 0
             # Progress goes back with the car (the nearest path point behind it).
             back = np.linalg.norm(padded[p, : progress[p] + 1] - state[p, :2], axis=1)
             best[p] = progress[p] = int(back.argmin())
     trajs = []
     for p in range(m):
-        s = np.concatenate([np.asarray(starts[p], np.float64)[None], traj_s[p].astype(np.float64)])
-        trajs.append((s, traj_u[p].astype(np.float64), traj_dt[p].astype(np.float64)))
+        ts, tu, tdt = _join(chunks[p], robot.dx)
+        s = np.concatenate([np.asarray(starts[p], np.float64)[None], ts.astype(np.float64)])
+        trajs.append((s, tu.astype(np.float64), tdt.astype(np.float64)))
     return arrived, trajs
 
 
@@ -467,6 +494,78 @@ def _warm_search(robot: Robot) -> None:
         _WARM.add(robot.name)
 
 
+def _best_replica(scene: Scene, sdf: SdfGrid, robot: Robot, rep_start: np.ndarray, lines: list,
+                  goal: np.ndarray, squares: np.ndarray, key, cfg: ExperienceConfig, rng):
+    """Roll out every replica (`cfg.replicas`) of M cars in one batch; per car the shortest
+    replica that arrived and passes the referee's check.
+
+    Args:
+        rep_start: f64[R,M,dx] each replica's start state (NaN rows: none valid).
+        lines: M paths; goal: i64[M] goal-square rows.
+
+    Returns:
+        (ok bool[M], M trajectories (or None), the chosen start states f64[M,dx]).
+    """
+    n_rep, m = rep_start.shape[:2]
+    live = np.all(np.isfinite(rep_start), axis=2).reshape(-1)
+    flat = rep_start.reshape(n_rep * m, -1)
+    flat = np.where(live[:, None], flat, np.tile(np.nan_to_num(rep_start[0]), (n_rep, 1)))
+    arrived, got = rollout(sdf, robot, flat, list(lines) * n_rep, np.tile(goal, n_rep), squares,
+                           key, cfg, rng,
+                           signs=np.repeat([sg for sg, _ in cfg.replicas[:n_rep]], m),
+                           lookahead=np.repeat([la for _, la in cfg.replicas[:n_rep]], m))
+    arrived &= live
+    lens = np.array([path_length(t[0]) for t in got]).reshape(n_rep, m)
+    lens = np.where(arrived.reshape(n_rep, m), lens, np.inf)
+    pick = lens.argmin(axis=0)
+    home = np.isfinite(lens.min(axis=0))
+    chosen = [got[r * m + j] for j, r in enumerate(pick.tolist())]
+    start = flat.reshape(n_rep, m, -1)[pick, np.arange(m)]
+    good = home & check_trajectories(scene, sdf, robot, chosen, start, squares[goal])
+    return good, [c if g else None for c, g in zip(chosen, good)], start
+
+
+def _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, squares, key,
+                    cfg: ExperienceConfig, rng) -> None:
+    """Continue each pair in `left` from a solved same-source trajectory: from its state
+    farthest along the pair's own path (within `prefix_tol` m of it, at least
+    `prefix_gain` m along), roll out the rest of the path; a car that arrives and passes
+    the check is the pair's trajectory (prefix + rollout, METHOD_PREFIX). In place."""
+    plans = []
+    for i in left:
+        a = int(pairs[i, 0])
+        pts = _resample(np.asarray(lines[i], np.float64), cfg.spacing)
+        tree = cKDTree(pts)
+        best = (int(round(cfg.prefix_gain / cfg.spacing)) - 1, None, 0)
+        for j in np.flatnonzero((pairs[:, 0] == a) & (method != METHOD_FAILED)
+                                & (method != METHOD_GAVE_UP)).tolist():
+            xy = trajs[j][0][:, :2]
+            d, idx = tree.query(xy)
+            # Near the path, and no detour to get there (the prefix at most `prefix_detour`
+            # times the path's length to that point, plus 2 m).
+            walked = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+            idx = np.where((d <= cfg.prefix_tol)
+                           & (walked <= cfg.prefix_detour * idx * cfg.spacing + 2.0), idx, -1)
+            t = int(idx.argmax())
+            if idx[t] > best[0]:
+                best = (int(idx[t]), j, t)
+        if best[1] is not None:
+            plans.append((i, best[1], best[2], pts[best[0]:]))
+    if not plans:
+        return
+    n_rep = len(cfg.replicas)
+    st = np.stack([trajs[j][0][t] for _, j, t, _ in plans])
+    ok, got, _ = _best_replica(scene, sdf, robot, np.broadcast_to(st, (n_rep, *st.shape)).copy(),
+                               [p[3] for p in plans], pairs[[p[0] for p in plans], 1], squares,
+                               key, cfg, rng)
+    for (i, j, t, _), good, g in zip(plans, ok, got):
+        if good:
+            s0, u0, dt0 = trajs[j]
+            trajs[i] = (np.concatenate([s0[:t + 1], g[0][1:]]), np.concatenate([u0[:t], g[1]]),
+                        np.concatenate([dt0[:t], g[2]]))
+            method[i] = METHOD_PREFIX
+
+
 def _fallback(scene: Scene, sdf: SdfGrid, robot: Robot, rm: Roadmap, squares, a: int, b: int,
               start, seed: int, cfg: ExperienceConfig):
     """The grouped search from `start` (at point a) to point b's square, guided by the
@@ -521,31 +620,54 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
     _, car_lines = _pair_polylines(drivable_roadmap(rm, sdf, robot, cfg), pairs)
     lines = [c if c is not None else ln for c, ln in zip(car_lines, lines)]
 
-    # Start states: at rest at a, heading toward the path ~1.5 m ahead (b if disconnected).
+    # Start states: at rest at a, facing the path ~1.5 m ahead (b if disconnected), or with
+    # the rear toward it for the replicas that start driving backward.
     toward = np.stack([_resample(ln, 0.5)[min(3, len(_resample(ln, 0.5)) - 1)]
                        if ln is not None else points[b] for ln, (_, b) in zip(lines, pairs)])
-    starts = _start_states(sdf, scene, robot, points[pairs[:, 0]], toward)
+    src = points[pairs[:, 0]]
+    starts = _start_states(sdf, scene, robot, src, toward)
     method = np.zeros(k, np.uint8)
     trajs: list = [None] * k
     can = np.flatnonzero(np.isfinite(ref) & np.all(np.isfinite(starts), axis=1))
+    reps = cfg.replicas
+    key = jax.random.PRNGKey(int(rng.integers(2**31)))
     if len(can):
-        key = jax.random.PRNGKey(int(rng.integers(2**31)))
-        arrived, got = rollout(sdf, robot, starts[can], [lines[i] for i in can], pairs[can, 1],
-                               squares, key, cfg, rng)
-        good = check_trajectories(scene, sdf, robot, got, starts[can], squares[pairs[can, 1]])
+        rep_start = np.stack([starts[can] if sg > 0 else _start_states(
+            sdf, scene, robot, src[can], 2.0 * src[can] - toward[can]) for sg, _ in reps])
+        home, got, got_start = _best_replica(scene, sdf, robot, rep_start,
+                                             [lines[i] for i in can], pairs[can, 1], squares,
+                                             jax.random.fold_in(key, 0), cfg, rng)
         for j, i in enumerate(can.tolist()):
-            if arrived[j] and good[j]:
-                trajs[i], method[i] = got[j], METHOD_ROLLOUT
-    for i in np.flatnonzero(method == METHOD_FAILED).tolist():
-        if not np.all(np.isfinite(starts[i])):
-            continue
-        _warm_search(robot)
-        a, b = (int(x) for x in pairs[i])
-        got = _fallback(scene, sdf, robot, rm, squares, a, b, starts[i],
-                        int(rng.integers(2**31)), cfg)
-        if got is not None and check_trajectories(scene, sdf, robot, [got], starts[i:i + 1],
-                                                  squares[b:b + 1])[0]:
-            trajs[i], method[i] = got, METHOD_SEARCH
+            if home[j]:
+                trajs[i], method[i], starts[i] = got[j], METHOD_ROLLOUT, got_start[j]
+    # The pairs left: per round, continue each from the farthest point along its own path
+    # that a solved pair from the same point reached (a hard spot near a is then passed
+    # once for all its pairs), then search one pair per source point; the rest search.
+    for rnd in range(cfg.prefix_rounds + 1):
+        left = [i for i in can.tolist() if method[i] == METHOD_FAILED]
+        if not left:
+            break
+        if rnd:
+            _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, squares,
+                            jax.random.fold_in(key, rnd), cfg, rng)
+            left = [i for i in left if method[i] == METHOD_FAILED]
+        if rnd < cfg.prefix_rounds:
+            # One search per source point, the pair with the longest reference first.
+            firsts = {}
+            for i in sorted(left, key=lambda i: -ref[i]):
+                firsts.setdefault(int(pairs[i, 0]), i)
+            left = list(firsts.values())
+        for i in left:
+            _warm_search(robot)
+            a, b = (int(x) for x in pairs[i])
+            got = _fallback(scene, sdf, robot, rm, squares, a, b, starts[i],
+                            int(rng.integers(2**31)), cfg)
+            if got is not None and check_trajectories(scene, sdf, robot, [got], starts[i:i + 1],
+                                                      squares[b:b + 1])[0]:
+                trajs[i], method[i] = got, METHOD_SEARCH
+            else:
+                method[i] = METHOD_GAVE_UP
+    method[method == METHOD_GAVE_UP] = METHOD_FAILED
     ok = method != METHOD_FAILED
     length = np.array([path_length(t[0]) if t is not None else np.nan for t in trajs])
     paths = tuple(t[0][:, :2].copy() if t is not None else np.zeros((0, 2)) for t in trajs)
@@ -581,7 +703,7 @@ def _task(task: tuple) -> dict:
                          seed, "car", cfg)
     ex.save(out_dir)
     return {"index": index, "seconds": ex.seconds,
-            "method": np.bincount(ex.method, minlength=3).tolist()}
+            "method": np.bincount(ex.method, minlength=len(METHOD_NAMES)).tolist()}
 
 
 def make_experiences(cell: str, out_dir, scenes=None, n_envs: int = 100, seed: int = 0,
