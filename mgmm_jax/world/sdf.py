@@ -370,14 +370,6 @@ def is_valid(scene: Scene, robot: Robot, states) -> np.ndarray:
     return out[0] if single else out
 
 
-def bucket_size(n: int, minimum: int = 256) -> int:
-    """The smallest size >= n of the form k * 2^j with k in 4..8 (at least `minimum`)."""
-    if n <= minimum:
-        return minimum
-    step = 1 << max(int(n - 1).bit_length() - 3, 0)
-    return -(-n // step) * step
-
-
 def pad_pow2(x: np.ndarray, minimum: int = 64) -> np.ndarray:
     """Pad the leading axis to a power of two (repeating row 0), so batch shapes fall into
     a few buckets and jitted kernels are compiled a few times only."""
