@@ -11,6 +11,9 @@ import csv
 import json
 import os
 import shutil
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -135,6 +138,39 @@ def test_resume_skips_done_runs_and_repairs_a_truncated_line(scenes, results, ca
     assert results.read_text().endswith("\n")
     assert {r["scene"] for r in after} == {r["scene"] for r in before}
     assert all(len(r) == len(bench.COLUMNS) and None not in r.values() for r in after)
+
+
+@pytest.mark.slow  # two bench processes of 10 real runs: ~60 s on the shared machine
+def test_a_killed_bench_resumes_and_loses_at_most_the_runs_in_flight(scenes, tmp_path):
+    """SIGKILL the bench (2 workers) once it has written some rows; the file still parses,
+    and the same command finishes the job with every run exactly once."""
+    out = tmp_path / "killed.csv"
+    argv = [sys.executable, "-m", "mgmm_jax.bench", "--scenes", str(scenes / "b-invalid.json"),
+            "--seeds", "0-9", "--time-limit", TIME_LIMIT, "--workers", "2", "--no-warmup",
+            "--out", str(out), "--no-summary"]
+    proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if out.exists() and out.read_text().count("\n") >= 3:  # the header and 2 rows
+                break
+            time.sleep(0.05)
+        killed = proc.poll() is None
+        proc.kill()
+    finally:
+        proc.wait()
+    header, rows, _ = bench.read_csv(out)
+    assert tuple(header) == bench.COLUMNS and len(rows) >= 2
+    if killed:
+        assert len(rows) < 10  # it stopped before the end
+    run = subprocess.run(argv, check=False, cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert f"{len(rows)} already in" in run.stderr
+    final = _rows(out)
+    assert sorted(int(r["seed"]) for r in final) == list(range(10))  # each run exactly once
+    assert {r["reason"] for r in final} == {"refused"}
 
 
 def test_a_crashed_run_is_a_row_and_runs_again_on_resume(scenes, tmp_path, monkeypatch,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import sys
@@ -191,12 +192,11 @@ def bench(args, log=None) -> int:
         progress = Progress(len(todo), skipped, args.progress_every)
         t0 = time.perf_counter()
         try:
-            if todo:
-                for task, row, tb in run_tasks(todo, args.time_limit, executor=args.executor,
-                                               workers=workers, pin=not args.no_pin,
-                                               ray_address=args.ray_address,
-                                               hang_s=args.hang_timeout,
-                                               warmup=not args.no_warmup):
+            runs = run_tasks(todo, args.time_limit, executor=args.executor, workers=workers,
+                             pin=not args.no_pin, ray_address=args.ray_address,
+                             hang_s=args.hang_timeout, warmup=not args.no_warmup)
+            with contextlib.closing(runs):  # ^C: the workers stop here, not at collection
+                for task, row, tb in runs:
                     out.append(row)
                     if row["reason"] == CRASHED:
                         crashed += 1

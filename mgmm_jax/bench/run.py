@@ -49,9 +49,10 @@ def run_task(job: Job) -> dict:
     """The measured fields of one run (the parent adds `task.static`).
 
     The scene is read inside the run, as `plan` does with a path (the paper's runtime
-    includes it). Before the first run of a (planner, robot) in this process the kernels
-    are compiled outside the clock (`compile_s`), unless `job.warmup` is False. A scene that does not load and a scene the planner refuses (a start
-    invalid for the robot, ...) are rows with `error` set; any other exception propagates (the executor reports it).
+    includes it). Before this process's first run of a (planner, robot) the kernels are
+    compiled outside the clock (`compile_s`), unless `job.warmup` is False. A scene that
+    does not load and a scene the planner refuses (a start invalid for the robot, ...) are
+    rows with `error` set; any other exception propagates (the executor reports it).
     """
     import mgmm_jax as mg
     from mgmm_jax.world.published import load_published_instance
@@ -80,11 +81,12 @@ def run_task(job: Job) -> dict:
 
         compile_s = warm_kernels(task.robot, (task.planner,)).seconds
         _WARMED.add(combo)
+    t_plan = time.perf_counter()
     try:
         sol = mg.plan(scene, task.robot, task.planner, task.seed, limit - t_load)
     except mg.PlanningError as exc:
         row.update(solved=0, reason=REFUSED, error=error_line(exc),
-                   runtime_s=fmt(time.perf_counter() - t0))
+                   runtime_s=fmt(t_load + time.perf_counter() - t_plan))
         return row
     _PLANNED.add(combo)
     row.update(solved=int(sol.solved), runtime_s=fmt(sol.runtime_s + t_load),
