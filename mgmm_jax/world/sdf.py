@@ -14,7 +14,8 @@ is therefore certainly free when `I(c) > r + error`, which is what `is_valid` te
 bounds are tested analytically.
 
 How it is computed: the (tile, segment) pairs whose 8 x 8-node tile lies within BAND of the
-segment are evaluated in one jitted kernel and scatter-min'ed into the tiles; the sign comes
+segment are evaluated by one jitted kernel in fixed chunks of `PAIR_CHUNK` pairs (one
+compiled shape for every scene) and scatter-min'ed into the tiles; the sign comes
 from one scanline pass over all polygons. Measured on published 16-point scenes at h = 0.05
 (1088^2 nodes): 21-30 ms per scene, storage the dearest (2356 segments).
 
@@ -371,8 +372,9 @@ def is_valid(scene: Scene, robot: Robot, states) -> np.ndarray:
 
 
 def pad_pow2(x: np.ndarray, minimum: int = 64) -> np.ndarray:
-    """Pad the leading axis to a power of two (repeating row 0), so batch shapes fall into
-    a few buckets and jitted kernels are compiled a few times only."""
+    """Pad the leading axis to a power of two (repeating row 0). The powers grow with the
+    input, so a new scene can still meet a new shape: prefer `map_rows`, whose shapes are
+    fixed."""
     n = len(x)
     m = max(minimum, 1 << max(n - 1, 0).bit_length())
     if m == n:
