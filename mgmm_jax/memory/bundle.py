@@ -1,0 +1,172 @@
+"""Memory bundles: one `.npz` file (no pickle) per memory.
+
+Contents: `format` ("mgmm-memory"), `version` (int), `meta` (JSON text: cell, robot, latent
+size, encoder and raster settings, package versions, training facts), `points` (the cell's
+fingerprint), the parameters as float16 arrays named `param/<path>`, centroids (float16),
+cluster validity, lengths, and the paths (float32 xy with offsets), plus `checksum`: the
+sha256 of every other entry (name, dtype, shape, bytes, in name order). Loading refuses, with
+an MgmmError naming the file and the reason: a missing, empty, truncated or corrupted file
+(the zip CRC or the checksum), another format, a newer version, or missing entries.
+Writing is atomic (`mgmm_jax.atomic`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from flax import traverse_util
+
+from mgmm_jax.atomic import write_bytes_atomic
+from mgmm_jax.errors import MgmmError
+from mgmm_jax.memory.dataset import parse_cell
+from mgmm_jax.memory.encoder import EncoderConfig
+from mgmm_jax.memory.raster import RasterConfig
+from mgmm_jax.memory.retrieval import Memory
+
+FORMAT = "mgmm-memory"
+VERSION = 1
+DATA_DIR = Path(__file__).resolve().parent.parent / "data" / "memory"
+_REQUIRED = ("format", "version", "meta", "points", "centroids", "cvalid", "lengths",
+             "path_offsets", "path_xy", "checksum")
+
+
+def _digest(arrays: dict) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        if name == "checksum":
+            continue
+        a = np.ascontiguousarray(arrays[name])
+        h.update(name.encode())
+        h.update(a.dtype.str.encode())
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _versions() -> dict:
+    import flax
+    import jax
+    import optax
+
+    try:
+        from importlib.metadata import version
+
+        pkg = version("mgmm-jax")
+    except Exception:  # an uninstalled checkout
+        pkg = "unknown"
+    return {"mgmm_jax": pkg, "jax": jax.__version__, "flax": flax.__version__,
+            "optax": optax.__version__, "numpy": np.__version__}
+
+
+def memory_arrays(mem: Memory) -> dict:
+    """The bundle's entries (name -> numpy array), checksum included."""
+    meta = {"cell": mem.cell, "robot": mem.robot, "latent": mem.latent,
+            "encoder": {"kind": mem.encoder.kind, "latent": mem.encoder.latent,
+                        "channels": list(mem.encoder.channels), "proj": mem.encoder.proj,
+                        "hidden": mem.encoder.hidden},
+            "raster": {"fine": mem.raster.fine, "image": mem.raster.image,
+                       "spacing": mem.raster.spacing},
+            "combine": mem.combine, "versions": _versions(), "info": mem.meta}
+    out = {"format": np.array(FORMAT), "version": np.array(VERSION, np.int64),
+           "meta": np.array(json.dumps(meta, sort_keys=True)),
+           "points": np.asarray(mem.points, np.float64),
+           "centroids": np.asarray(mem.centroids, np.float16),
+           "cvalid": np.asarray(mem.cvalid, bool),
+           "lengths": np.asarray(mem.lengths, np.float32),
+           "path_offsets": np.asarray(mem.path_offsets, np.int64),
+           "path_xy": np.asarray(mem.path_xy, np.float32)}
+    for name, leaf in traverse_util.flatten_dict(mem.params, sep="/").items():
+        out[f"param/{name}"] = np.asarray(leaf, np.float16)
+    out["checksum"] = np.array(_digest(out))
+    return out
+
+
+def save_memory(mem: Memory, path) -> Path:
+    """Write a memory bundle atomically; returns its path."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **memory_arrays(mem))
+    return write_bytes_atomic(path, buf.getvalue())
+
+
+def resolve(source) -> Path:
+    """A bundle path from a path or a cell name (a shipped `data/memory/<cell>.npz`)."""
+    p = Path(source)
+    if p.exists() or p.suffix or "/" in str(source):
+        return p
+    try:
+        parse_cell(str(source))
+    except MgmmError:
+        return p
+    return DATA_DIR / f"{source}.npz"
+
+
+def load_memory(source) -> Memory:
+    """A memory from a bundle file or a cell name (e.g. "maze-9": the shipped bundle).
+
+    Raises:
+        MgmmError: naming the file and the reason it was refused.
+    """
+    path = resolve(source)
+    if not path.is_file():
+        hint = (f"; train one with python -m mgmm_jax.train --cell {source} --out {path}"
+                if path.parent == DATA_DIR else "")
+        raise MgmmError(f"memory bundle {path}: no such file{hint}")
+    if path.stat().st_size == 0:
+        raise MgmmError(f"memory bundle {path}: empty file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files}
+    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError, zipfile.LargeZipFile,
+            NotImplementedError, RuntimeError) as exc:
+        raise MgmmError(f"memory bundle {path}: unreadable, truncated or corrupted "
+                        f"({type(exc).__name__}: {exc})") from None
+    if "format" not in arrays or str(arrays["format"]) != FORMAT:
+        got = str(arrays["format"]) if "format" in arrays else "none"
+        raise MgmmError(f"memory bundle {path}: format {got!r}, expected {FORMAT!r}")
+    version = int(arrays["version"]) if "version" in arrays else -1
+    if version > VERSION:
+        raise MgmmError(f"memory bundle {path}: format version {version} is newer than this "
+                        f"package reads ({VERSION}); update mgmm_jax")
+    if version != VERSION:
+        raise MgmmError(f"memory bundle {path}: format version {version} unknown "
+                        f"(this package reads {VERSION})")
+    missing = [n for n in _REQUIRED if n not in arrays]
+    if missing:
+        raise MgmmError(f"memory bundle {path}: missing entries {missing}")
+    if str(arrays["checksum"]) != _digest(arrays):
+        raise MgmmError(f"memory bundle {path}: checksum mismatch (the file is corrupted)")
+    try:
+        meta = json.loads(str(arrays["meta"]))
+        e, r = meta["encoder"], meta["raster"]
+        enc = EncoderConfig(kind=e["kind"], latent=int(e["latent"]),
+                            channels=tuple(int(c) for c in e["channels"]), proj=int(e["proj"]),
+                            hidden=int(e["hidden"]))
+        rcfg = RasterConfig(fine=int(r["fine"]), image=int(r["image"]),
+                            spacing=float(r["spacing"]))
+        params = traverse_util.unflatten_dict(
+            {n[len("param/"):]: arrays[n].astype(np.float32)
+             for n in arrays if n.startswith("param/")}, sep="/")
+        mem = Memory(cell=str(meta["cell"]), points=arrays["points"].astype(np.float64),
+                     robot=str(meta["robot"]), encoder=enc, raster=rcfg, params=params,
+                     centroids=arrays["centroids"].astype(np.float32),
+                     cvalid=arrays["cvalid"].astype(bool),
+                     lengths=arrays["lengths"].astype(np.float32),
+                     path_offsets=arrays["path_offsets"].astype(np.int64),
+                     path_xy=arrays["path_xy"].astype(np.float32),
+                     combine=str(meta.get("combine", "mean5")),
+                     meta=dict(meta.get("info", {}), versions=meta.get("versions", {})))
+    except (KeyError, ValueError, TypeError) as exc:
+        raise MgmmError(f"memory bundle {path}: bad metadata ({type(exc).__name__}: {exc})") \
+            from None
+    k, c = mem.cvalid.shape
+    p = len(mem.points)
+    if k != p * (p - 1) or mem.centroids.shape[:2] != (k, c) or \
+            len(mem.path_offsets) != k * c + 1:
+        raise MgmmError(f"memory bundle {path}: inconsistent shapes (points {p}, centroids "
+                        f"{mem.centroids.shape}, offsets {len(mem.path_offsets)})")
+    return mem

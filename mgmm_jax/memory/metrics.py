@@ -1,0 +1,56 @@
+"""Quality measures of a memory on environments it did not see.
+
+* `spearman_median`: per environment, the Spearman correlation over its ordered pairs
+  between predicted distances and planned lengths; the median over environments.
+* `clear_share`: the share of a polyline's length whose points are at least `clear` metres
+  from every obstacle (the car's half-width), on the scene's SDF grid.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import spearmanr
+
+from mgmm_jax.world.scene import Scene
+
+HALF_WIDTH = 0.45
+
+
+def spearman_median(pred: np.ndarray, true: np.ndarray) -> float:
+    """Median over environments of Spearman(pred[e], true[e]) over the finite pairs.
+
+    pred, true: f64[E,K].
+    """
+    out = []
+    for p, t in zip(np.asarray(pred), np.asarray(true)):
+        m = np.isfinite(p) & np.isfinite(t)
+        if m.sum() >= 3 and np.ptp(t[m]) > 0 and np.ptp(p[m]) > 0:
+            out.append(spearmanr(p[m], t[m]).statistic)
+    return float(np.median(out)) if out else float("nan")
+
+
+def clear_share(scene: Scene, xy: np.ndarray, clear: float = HALF_WIDTH,
+                spacing: float = 0.1, sdf=None) -> float:
+    """Share of the polyline's length whose points are >= clear m from every obstacle."""
+    from mgmm_jax.memory.training import resample
+    from mgmm_jax.world.sdf import scene_sdf, sdf_lookup
+
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    if len(xy) < 2:
+        return float("nan")
+    pts = resample(xy, spacing)
+    sdf = sdf if sdf is not None else scene_sdf(scene)
+    d = np.asarray(sdf_lookup(sdf, pts.astype(np.float32)))
+    ok = d >= clear
+    # Each point stands for the half segments on either side of it.
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    w = np.concatenate([[0.0], seg]) * 0.5 + np.concatenate([seg, [0.0]]) * 0.5
+    return float(np.sum(w * ok) / max(np.sum(w), 1e-12))
+
+
+def straight_distances(points: np.ndarray) -> np.ndarray:
+    """f64[K] straight-line a -> b distance of every ordered pair."""
+    from mgmm_jax.memory.dataset import cell_pairs
+
+    pr = cell_pairs(len(points))
+    return np.linalg.norm(points[pr[:, 0]] - points[pr[:, 1]], axis=1)

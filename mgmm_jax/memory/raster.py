@@ -1,0 +1,287 @@
+"""The encoder's input: an occupancy image of the whole world, from a fixed-shape,
+padded point representation of a scene's obstacles.
+
+Every obstacle (polygon, box, or circle as a 32-gon) becomes a cloud of sample points in its
+own frame: a grid of `spacing` metres over its interior plus its boundary densified at the
+same spacing. A rigid move of an obstacle is then a rotation and translation of its points,
+and an image is one scatter of all points into a fine grid (a pixel is occupied when a
+point falls in it) followed by an average pool down to the encoder's resolution. This one
+jitted function makes both the scene's own image (identity moves) and every hallucinated
+variant (`augment.py`), so the two can never disagree on how a shape is drawn.
+
+Why points and not polygon edge tests: a 48 x 48 even-odd test over ~2,000 padded edges costs
+~40 ms per image on this CPU; the scatter of ~20k points costs ~0.1 ms, so variants can be
+made on the fly while training (no variant images on disk).
+
+Shapes are padded to buckets (obstacles to a power of two >= 64, points to a multiple of
+2048; padded points carry weight 0) so one compile serves every scene of a cell.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mgmm_jax.world.families import raster_window
+from mgmm_jax.world.scene import Circle, Scene
+
+CIRCLE_SIDES = 32
+BIG_RADIUS = 6.0  # m: obstacles this large (rings, long walls) are only jittered, never shuffled
+WALL_TOL = 1e-3
+
+
+@dataclasses.dataclass(frozen=True)
+class RasterConfig:
+    """How a scene becomes an image (static: a change recompiles).
+
+    Attributes:
+        fine: pixels per side of the fine occupancy grid over the bounds (the collision
+            check of augmentation runs on it).
+        image: pixels per side of the encoder's image; `fine` must be a multiple of it.
+        spacing: metres between an obstacle's interior sample points; its boundary is
+            sampled twice as densely (the clearance check sees the boundary; an interior
+            pixel missed at some rotation only dims the pooled image a little).
+    """
+
+    fine: int = 144
+    image: int = 48
+    spacing: float = 0.3
+
+    def __post_init__(self):
+        if self.fine % self.image:
+            raise ValueError(f"RasterConfig: fine {self.fine} is not a multiple of image "
+                             f"{self.image}")
+
+
+@struct.dataclass
+class SceneGeom:
+    """A scene's obstacles as padded point clouds (one environment; stack for many).
+
+    Attributes:
+        local: f32[N,2] sample points in their obstacle's frame (relative to its centre).
+        owner: i32[N] obstacle index of each point.
+        weight: f32[N] 1 for a real point, 0 for padding.
+        center: f32[O,2] obstacle centres (bounding-box centre).
+        radius: f32[O] bounding radius of each obstacle (0 for padding).
+        movable: f32[O] 1 where augmentation may move the obstacle (0: fixed walls, padding).
+        big: f32[O] 1 for obstacles that are only jittered, never shuffled.
+        origin: f32[2] lower-left corner of the bounds.
+        size: f32[] side of the (square) world in metres.
+    """
+
+    local: jax.Array
+    owner: jax.Array
+    weight: jax.Array
+    center: jax.Array
+    radius: jax.Array
+    movable: jax.Array
+    big: jax.Array
+    origin: jax.Array
+    size: jax.Array
+
+    @property
+    def n_obstacles(self) -> int:
+        return int(self.center.shape[-2])
+
+
+def _pow2(n: int, minimum: int) -> int:
+    return max(minimum, 1 << max(int(n) - 1, 0).bit_length())
+
+
+def obstacle_polygons(scene: Scene) -> list[np.ndarray]:
+    """Every obstacle as a vertex array f64[n,2] in file order (circles as 32-gons)."""
+    out = []
+    for o in scene.obstacles:
+        if isinstance(o, Circle):
+            a = np.linspace(0.0, 2 * np.pi, CIRCLE_SIDES, endpoint=False)
+            out.append(np.asarray(o.center) + o.radius * np.stack([np.cos(a), np.sin(a)], 1))
+        else:
+            out.append(np.asarray(o.to_polygon(), dtype=np.float64))
+    return out
+
+
+def _sample_polygon(poly: np.ndarray, h: float) -> np.ndarray:
+    """f64[M,2]: the centres of an h-metre grid that lie inside poly (a scanline even-odd
+    test, `families.raster_window`) plus its boundary every <= h/2 metres."""
+    key = (poly.tobytes(), float(h))
+    hit = _SAMPLES.get(key)
+    if hit is not None:
+        return hit
+    lo = poly.min(axis=0)
+    # The window test works on a grid anchored at 0: shift the polygon next to the origin.
+    base = np.floor(lo / h) * h - h
+    q = poly - base
+    npix = int(np.ceil((q.max(axis=0).max()) / h)) + 2
+    i0, j0, m = raster_window(q, h, npix)
+    ii, jj = np.nonzero(m)
+    inner = np.stack([(jj + j0 + 0.5) * h, (ii + i0 + 0.5) * h], axis=1) + base
+    a, b = poly, np.roll(poly, -1, axis=0)
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / (0.5 * h)).astype(int), 1)
+    i = np.repeat(np.arange(len(a)), n)
+    t = np.arange(len(i)) - np.repeat(np.cumsum(n) - n, n)
+    edge = a[i] + (t / n[i])[:, None] * (b[i] - a[i])
+    out = np.concatenate([inner, edge])
+    if len(_SAMPLES) > 4096:  # walls repeat across a cell's scenes; clutter rarely does
+        _SAMPLES.clear()
+    _SAMPLES[key] = out
+    return out
+
+
+_SAMPLES: dict = {}
+
+
+def _wall_keys(scene: Scene) -> set:
+    """Rounded bounding boxes of the family's fixed walls (empty if none or unknown)."""
+    if scene.family not in ("maze", "storage"):
+        return set()
+    from mgmm_jax.world.families import make_family
+
+    grid = math.isqrt(scene.n_goals + 1)
+    if grid * grid != scene.n_goals + 1 or grid not in (2, 3, 4):
+        return set()
+    return {_box_key(w) for w in make_family(scene.family).walls(grid)}
+
+
+def _box_key(poly: np.ndarray) -> tuple:
+    return tuple(np.round(np.concatenate([poly.min(0), poly.max(0)]), 2).tolist()) + (len(poly),)
+
+
+def scene_geometry(scene: Scene, cfg: RasterConfig = RasterConfig(),
+                   n_obstacles: int | None = None, n_points: int | None = None) -> SceneGeom:
+    """The padded point representation of a scene (host numpy, then device arrays).
+
+    Args:
+        scene: the scene (its bounds must be square, as every published world is).
+        cfg: raster settings (only `spacing` is used here).
+        n_obstacles, n_points: pad to these sizes (default: the buckets of this scene);
+            pass a cell's common sizes to stack many environments.
+    """
+    polys = obstacle_polygons(scene)
+    walls = _wall_keys(scene)
+    pts, owner, center, radius, movable, big = [], [], [], [], [], []
+    for i, p in enumerate(polys):
+        c = 0.5 * (p.min(axis=0) + p.max(axis=0))
+        s = _sample_polygon(p, cfg.spacing) - c
+        pts.append(s)
+        owner.append(np.full(len(s), i))
+        center.append(c)
+        r = float(np.linalg.norm(p - c, axis=1).max())
+        radius.append(r)
+        movable.append(0.0 if _box_key(p) in walls else 1.0)
+        big.append(1.0 if r > BIG_RADIUS else 0.0)
+    n = sum(len(s) for s in pts)
+    o = len(polys)
+    no = n_obstacles or _pow2(o, 64)
+    npt = n_points or max(4096, -(-n // 2048) * 2048)  # buckets of 2048 points
+    if o > no or n > npt:
+        raise ValueError(f"scene {scene.name!r}: {o} obstacles / {n} points exceed the "
+                         f"padding {no} / {npt}")
+    local = np.zeros((npt, 2), np.float32)
+    own = np.full(npt, no - 1, np.int32)
+    w = np.zeros(npt, np.float32)
+    if n:
+        local[:n] = np.concatenate(pts)
+        own[:n] = np.concatenate(owner)
+        w[:n] = 1.0
+
+    def padded(v, fill=0.0, shape=()):
+        out = np.full((no,) + shape, fill, np.float32)
+        if o:
+            out[:o] = np.asarray(v, np.float32).reshape((o,) + shape)
+        return out
+
+    xmin, ymin, xmax, ymax = np.asarray(scene.bounds, np.float64)
+    return SceneGeom(local=local, owner=own, weight=w, center=padded(center, shape=(2,)),
+                     radius=padded(radius), movable=padded(movable), big=padded(big),
+                     origin=np.array([xmin, ymin], np.float32),
+                     size=np.float32(max(xmax - xmin, ymax - ymin)))
+
+
+def geometry_sizes(geoms) -> tuple[int, int]:
+    """The common (obstacle, point) padding of many environments' geometries."""
+    return (max(g.center.shape[0] for g in geoms), max(g.local.shape[0] for g in geoms))
+
+
+def stack_geometries(scenes, cfg: RasterConfig = RasterConfig()) -> SceneGeom:
+    """One SceneGeom with a leading environment axis [E, ...], padded to common sizes."""
+    first = [scene_geometry(s, cfg) for s in scenes]
+    no, npt = geometry_sizes(first)
+    geoms = [g if (g.center.shape[0], g.local.shape[0]) == (no, npt)
+             else scene_geometry(s, cfg, no, npt) for g, s in zip(first, scenes)]
+    return jax.tree_util.tree_map(lambda *x: np.stack(x), *geoms)
+
+
+def identity_moves(geom: SceneGeom):
+    """(rot f32[O,2] = (cos, sin), shift f32[O,2]) of no move."""
+    o = geom.center.shape[-2]
+    rot = jnp.zeros(geom.center.shape[:-2] + (o, 2)).at[..., 0].set(1.0)
+    return rot, jnp.zeros(geom.center.shape[:-2] + (o, 2))
+
+
+def point_pixels(geom: SceneGeom, rot, shift, fine: int):
+    """i32[V,N] fine pixel (row-major, y then x) of every moved sample point in each of V
+    move sets; `fine * fine` for padding and points outside the world.
+
+    Args:
+        geom: one environment.
+        rot: f32[V,O,2] (cos, sin) of each obstacle's rotation about its centre.
+        shift: f32[V,O,2] translation of each obstacle.
+        fine: pixels per side (static).
+    """
+    # One `take` along the obstacle axis for all V move sets: a vmapped gather from the
+    # small per-obstacle table was ~4x slower on XLA:CPU.
+    table = jnp.concatenate([rot, geom.center + shift], axis=-1)  # [V,O,4]
+    per = jnp.take(table, geom.owner, axis=1)  # [V,N,4]
+    c, s = per[..., 0], per[..., 1]
+    lx, ly = geom.local[:, 0], geom.local[:, 1]
+    xy = per[..., 2:] + jnp.stack([c * lx - s * ly, s * lx + c * ly], axis=-1)
+    ij = jnp.floor((xy - geom.origin) * (fine / geom.size)).astype(jnp.int32)
+    inside = jnp.all((ij >= 0) & (ij < fine), axis=-1) & (geom.weight > 0)
+    return jnp.where(inside, ij[..., 1] * fine + ij[..., 0], fine * fine)
+
+
+def occupancy(pixels, fine: int):
+    """f32[M,fine,fine] occupancy from i32[M,N] `point_pixels` of M images.
+
+    One flat scatter for all images: a vmapped (batched) scatter is ~3x slower on XLA:CPU,
+    and `set` (every write is 1) ~2x faster than `add`.
+    """
+    m = pixels.shape[0]
+    size = fine * fine + 1  # the last cell of each image swallows padding
+    flat = (pixels + (jnp.arange(m, dtype=jnp.int32) * size)[:, None]).reshape(-1)
+    occ = jnp.zeros(m * size, jnp.float32).at[flat].set(1.0, mode="drop")
+    return occ.reshape(m, size)[:, :-1].reshape(m, fine, fine)
+
+
+def fine_occupancy(geom: SceneGeom, rot, shift, fine: int):
+    """f32[fine,fine] occupancy (row = y, column = x) of one environment's moved obstacles."""
+    return occupancy(point_pixels(geom, rot[None], shift[None], fine), fine)[0]
+
+
+def pool_image(occ, image: int):
+    """f32[image,image] mean of the fine occupancy over image-pixel blocks."""
+    fine = occ.shape[-1]
+    f = fine // image
+    return occ.reshape(occ.shape[:-2] + (image, f, image, f)).mean(axis=(-3, -1))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _raster_kernel(geom: SceneGeom, cfg: RasterConfig):
+    rot, shift = identity_moves(geom)
+    return pool_image(fine_occupancy(geom, rot, shift, cfg.fine), cfg.image)
+
+
+def rasterize(geom: SceneGeom, cfg: RasterConfig = RasterConfig()):
+    """f32[image,image] the occupancy image of an environment as it is (jitted, pure)."""
+    return _raster_kernel(geom, cfg)
+
+
+def raster_scene(scene: Scene, cfg: RasterConfig = RasterConfig()) -> np.ndarray:
+    """f32[image,image] the encoder image of a scene (host wrapper)."""
+    return np.asarray(rasterize(scene_geometry(scene, cfg), cfg))

@@ -1,0 +1,259 @@
+"""A trained memory and its retrieval: every pair of a scene in one call.
+
+`Memory.predict(scene, k)` rasterizes the scene once, encodes the image for all K pairs
+(one jitted call), and takes, per pair, the k nearest cluster centroids in that pair's
+latent space (`lax.top_k` over all pairs at once). The predicted a -> b distance combines
+the lengths of the retrieved clusters (`Memory.combine`: "top1", or "mean<n>", the mean of
+the n nearest; the published C++ averages the top 5).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mgmm_jax.errors import MgmmError
+from mgmm_jax.memory.dataset import cell_pairs
+from mgmm_jax.memory.encoder import EncoderConfig, encode
+from mgmm_jax.memory.raster import RasterConfig, rasterize, scene_geometry
+from mgmm_jax.world.scene import Scene
+
+POINT_TOL = 0.05  # m: a scene's start or goal centre matches a memory point within this
+
+
+def pair_index(a: int, b: int, n_points: int) -> int:
+    """Index of the ordered pair (a, b) in `cell_pairs(n_points)`."""
+    if a == b or not (0 <= a < n_points and 0 <= b < n_points):
+        raise MgmmError(f"pair ({a}, {b}): expected two different points in 0..{n_points - 1}")
+    return a * (n_points - 1) + (b if b < a else b - 1)
+
+
+@functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k"))
+def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: RasterConfig,
+                    k: int):
+    """(i32[K,k] nearest clusters, f32[K,k] latent distances, f32[K,D] latents) of a scene.
+
+    centroids f32[K,C,D]; cvalid bool[K,C].
+    """
+    img = rasterize(geom, rcfg)
+    lat = encode(params, img[None], enc)[:, 0]
+    d = jnp.sqrt(jnp.sum((centroids - lat[:, None, :]) ** 2, axis=-1))
+    d = jnp.where(cvalid, d, jnp.inf)
+    neg, idx = jax.lax.top_k(-d, k)
+    return idx, -neg, lat
+
+
+@dataclasses.dataclass(frozen=True)
+class Prediction:
+    """Every pair's retrieval for one scene.
+
+    Attributes:
+        distances: f64[P,P] predicted a -> b distance (memory point order), 0 on the diagonal.
+        top: i64[K,k] retrieved clusters per pair, best first (-1: fewer than k clusters).
+        latent_distance: f64[K,k] their distance in the pair's latent space.
+        seconds: wall time of the prediction (raster + encode + retrieve).
+    """
+
+    memory: "Memory"
+    distances: np.ndarray
+    top: np.ndarray
+    latent_distance: np.ndarray
+    seconds: float
+
+    def paths(self, a: int, b: int) -> list[np.ndarray]:
+        """Up to k xy polylines f64[n,2] from point a to point b, best first."""
+        k = pair_index(int(a), int(b), len(self.memory.points))
+        return [self.memory.path(k, int(c)) for c in self.top[k] if c >= 0]
+
+
+@dataclasses.dataclass
+class Memory:
+    """A cell's trained motion memory.
+
+    Attributes:
+        cell: e.g. "maze-9".
+        points: f64[P,2] the cell's points (goalPosition order), the memory's fingerprint.
+        robot: the robot the experiences were made with.
+        encoder, raster: the settings the parameters belong to.
+        params: the encoders' parameter pytree (float32).
+        centroids: f32[K,C,D] cluster centroids per pair (C padded).
+        cvalid: bool[K,C] real clusters.
+        lengths: f32[K,C] mean planned length of each cluster's experiences.
+        path_offsets: i64[K*C+1]; path_xy: f32[N,2]: cluster c of pair k's path is
+            path_xy[path_offsets[k*C+c]:path_offsets[k*C+c+1]].
+        combine: how the top-k lengths make the predicted distance ("top1" or "mean<n>").
+        meta: free information (training settings, versions, timings).
+    """
+
+    cell: str
+    points: np.ndarray
+    robot: str
+    encoder: EncoderConfig
+    raster: RasterConfig
+    params: dict
+    centroids: np.ndarray
+    cvalid: np.ndarray
+    lengths: np.ndarray
+    path_offsets: np.ndarray
+    path_xy: np.ndarray
+    combine: str = "mean5"
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        self._device = None
+
+    @property
+    def latent(self) -> int:
+        return self.encoder.latent
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.centroids.shape[0])
+
+    @property
+    def pairs(self) -> np.ndarray:
+        return cell_pairs(len(self.points))
+
+    def path(self, k: int, c: int) -> np.ndarray:
+        n = self.centroids.shape[1]
+        i = k * n + c
+        return np.asarray(self.path_xy[self.path_offsets[i]:self.path_offsets[i + 1]],
+                          np.float64)
+
+    def _dev(self):
+        if self._device is None:
+            self._device = jax.device_put((self.params, np.asarray(self.centroids, np.float32),
+                                           np.asarray(self.cvalid, bool)))
+        return self._device
+
+    def match(self, scene: Scene) -> np.ndarray:
+        """i64[P]: the memory point of the scene's start and each goal; MgmmError naming the
+        scene, the cell and the first point that matches none."""
+        pos = np.concatenate([np.asarray(scene.start, np.float64)[None, :2],
+                              np.asarray(scene.goals, np.float64)[:, :2]])
+        out = []
+        for i, p in enumerate(pos):
+            d = np.linalg.norm(self.points - p, axis=1)
+            if d.min() > POINT_TOL:
+                what = "start" if i == 0 else f"goal {i - 1}"
+                raise MgmmError(f"scene {scene.name!r}: {what} at {np.round(p, 3).tolist()} is "
+                                f"not a point of memory {self.cell} (nearest "
+                                f"{np.round(self.points[d.argmin()], 3).tolist()}, "
+                                f"{d.min():.2f} m away)")
+            out.append(int(d.argmin()))
+        out = np.asarray(out)
+        if len(set(out.tolist())) != len(self.points):
+            missing = sorted(set(range(len(self.points))) - set(out.tolist()))
+            raise MgmmError(f"scene {scene.name!r}: {len(pos)} start/goal positions do not "
+                            f"cover the {len(self.points)} points of memory {self.cell} "
+                            f"(point {missing[0] if missing else '?'} "
+                            f"{self.points[missing[0]].tolist() if missing else ''} missing)")
+        return out
+
+    def combined(self, top: np.ndarray, combine: str | None = None) -> np.ndarray:
+        """f64[K] predicted distance of each pair from its retrieved clusters."""
+        combine = combine or self.combine
+        lens = np.where(top >= 0, self.lengths[np.arange(len(top))[:, None],
+                                               np.maximum(top, 0)], np.nan)
+        if combine == "top1":
+            return lens[:, 0].astype(np.float64)
+        if combine.startswith("mean"):
+            n = int(combine[4:] or top.shape[1])
+            return np.nanmean(lens[:, :n], axis=1).astype(np.float64)
+        raise MgmmError(f"memory {self.cell}: unknown distance combination {combine!r} "
+                        "(top1 or mean<n>)")
+
+    def predict(self, scene: Scene, k: int = 5, combine: str | None = None) -> Prediction:
+        """Retrieve every pair's k best experiences for a scene (see the module doc)."""
+        t0 = time.perf_counter()
+        self.match(scene)
+        if k < 1:
+            raise MgmmError(f"memory {self.cell}: k must be >= 1, got {k}")
+        kk = min(int(k), self.centroids.shape[1])
+        how = combine or self.combine
+        n_comb = int(how[4:]) if how.startswith("mean") and how[4:].isdigit() else kk
+        kq = min(max(kk, n_comb), self.centroids.shape[1])
+        geom = scene_geometry(scene, self.raster)
+        params, cents, cvalid = self._dev()
+        idx, dist, _ = retrieve_kernel(params, geom, cents, cvalid, self.encoder, self.raster, kq)
+        idx, dist = np.asarray(idx).astype(np.int64), np.asarray(dist, np.float64)
+        idx = np.where(np.isfinite(dist), idx, -1)
+        flat = self.combined(idx, combine)
+        p = len(self.points)
+        d = np.zeros((p, p))
+        pr = self.pairs
+        d[pr[:, 0], pr[:, 1]] = flat
+        return Prediction(memory=self, distances=d, top=idx[:, :kk],
+                          latent_distance=dist[:, :kk], seconds=time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------- building
+
+
+def simplify(xy: np.ndarray, tol: float = 0.05) -> np.ndarray:
+    """Douglas-Peucker: the fewest vertices of xy f64[n,2] within tol metres (ends kept)."""
+    xy = np.asarray(xy, np.float64)
+    if len(xy) <= 2:
+        return xy.copy()
+    keep = np.zeros(len(xy), bool)
+    keep[[0, -1]] = True
+    stack = [(0, len(xy) - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j <= i + 1:
+            continue
+        a, b = xy[i], xy[j]
+        ab = b - a
+        q = xy[i + 1:j] - a
+        n = np.hypot(*ab)
+        d = (np.abs(ab[0] * q[:, 1] - ab[1] * q[:, 0]) / n if n > 0
+             else np.linalg.norm(q, axis=1))
+        m = int(d.argmax())
+        if d[m] > tol:
+            keep[i + 1 + m] = True
+            stack += [(i, i + 1 + m), (i + 1 + m, j)]
+    return xy[keep]
+
+
+def build_memory(exps, labels: np.ndarray, cent: np.ndarray, params, cfg, cell: str,
+                 robot: str = "car", combine: str = "mean5", path_tol: float = 0.05,
+                 meta: dict | None = None) -> Memory:
+    """A Memory from training: one cluster per label of each pair.
+
+    Args:
+        exps: the training `EnvExperiences`.
+        labels: i32[E,K] cluster labels (`training.cluster_labels`).
+        cent: f32[E,K,D] experience centroids (`training.centroids`).
+        params: trained parameters; cfg: their `TrainConfig`.
+    """
+    e, k = labels.shape
+    n_c = max(int(labels.max()) + 1, 1)
+    d = cent.shape[-1]
+    cents = np.zeros((k, n_c, d), np.float32)
+    cvalid = np.zeros((k, n_c), bool)
+    lengths = np.full((k, n_c), np.nan, np.float32)
+    paths = [[np.zeros((0, 2))] * n_c for _ in range(k)]
+    for j in range(k):
+        for c in range(int(labels[:, j].max()) + 1):
+            mem = np.flatnonzero(labels[:, j] == c)
+            if not len(mem):
+                continue
+            ln = np.array([exps[i].length[j] for i in mem], np.float64)
+            cents[j, c] = cent[mem, j].mean(axis=0)
+            cvalid[j, c] = True
+            lengths[j, c] = ln.mean()
+            rep = mem[int(np.argmin(np.abs(ln - ln.mean())))]
+            paths[j][c] = simplify(exps[rep].paths[j], path_tol)
+    flat = [p for row in paths for p in row]
+    off = np.concatenate([[0], np.cumsum([len(p) for p in flat])]).astype(np.int64)
+    xy = np.concatenate([p.reshape(-1, 2) for p in flat]).astype(np.float32)
+    return Memory(cell=cell, points=np.asarray(exps[0].points, np.float64), robot=robot,
+                  encoder=cfg.encoder, raster=cfg.raster,
+                  params=jax.tree_util.tree_map(np.asarray, params), centroids=cents,
+                  cvalid=cvalid, lengths=lengths, path_offsets=off, path_xy=xy,
+                  combine=combine, meta=dict(meta or {}))
