@@ -497,7 +497,12 @@ def _map_ray(fn, tasks: Sequence, workers, timeout_s, ray_address, compilation_c
             # fork warning cannot tell from a bare fork.
             warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called",
                                     category=RuntimeWarning)
-            ray.init(address=ray_address, **kwargs)
+            try:
+                ray.init(address=ray_address, **kwargs)
+            except Exception as exc:  # noqa: BLE001 - ConnectionError, ValueError, ...
+                where = f"the Ray cluster at {ray_address!r}" if ray_address else "a local Ray"
+                raise ExecutorError(f"executor 'ray': cannot start or reach {where}: "
+                                    f"{error_line(exc)}") from None
         started_here = True
     actor_cls = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_RayWorker)
     slots = max(1, int(ray.cluster_resources().get("CPU", 1)))
