@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import sys
+import types
 
 __version__ = "0.1.0"
 
@@ -117,3 +119,21 @@ def __getattr__(name: str):
 
 def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
+
+
+class _Package(types.ModuleType):
+    """The package module, kept from rebinding a public name to a submodule of that name.
+
+    Importing a submodule sets it on its package: `from mgmm_jax.plan import main` (the
+    command line) would turn `mgmm_jax.plan`, the function, into that module for the rest
+    of the process. The function stays; the module is in `sys.modules["mgmm_jax.plan"]`.
+    """
+
+    def __setattr__(self, name: str, value) -> None:
+        if (name in _LAZY and isinstance(value, types.ModuleType)
+                and value.__name__ == f"{__name__}.{name}"):
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package

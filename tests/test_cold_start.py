@@ -55,6 +55,16 @@ print(json.dumps(ok))
     assert got == {"plan": True, "load_scene": True, "dir": True, "all": True, "missing": True}
 
 
+def test_the_command_line_module_does_not_hide_plan():
+    got = _run("""
+import json, sys, mgmm_jax as mg
+from mgmm_jax.plan import main
+import mgmm_jax.plan
+print(json.dumps([mg.plan.__module__, callable(main), "mgmm_jax.plan" in sys.modules]))
+""")
+    assert got == ["mgmm_jax.planners", True, True]
+
+
 def test_star_import_and_the_memory_entry():
     """`load_memory` is listed once its module lands; until then `import *` still works."""
     got = _run("""
