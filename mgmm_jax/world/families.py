@@ -620,17 +620,24 @@ def _indices(folder: Path) -> list[int]:
     return sorted(int(p.stem) for p in folder.glob("*.txt") if p.stem.isdigit())
 
 
-def published_cell_stats(root, name: str, grid: int) -> dict:
-    """Mean and standard deviation of the obstacle count and occupied area (sum of polygon
-    areas) over all published variants of a cell, read from the published folder `root`."""
+def _published_variants(root, name: str, grid: int) -> list[list[np.ndarray]]:
+    """The polygons of every published variant of a cell (validated by published.py)."""
     folder = Path(root) / "Obstacles" / f"{PUBLISHED_NAMES[name]}_{grid}"
-    counts, areas = [], []
-    for i in _indices(folder):
-        polys = read_published_obstacles(published_paths(root, name, grid, i)[0])
-        counts.append(len(polys))
-        areas.append(sum(polygon_area(p) for p in polys))
-    if not counts:
+    variants = [read_published_obstacles(published_paths(root, name, grid, i)[0])
+                for i in _indices(folder)]
+    if not variants:
         raise MgmmError(f"{folder}: no published obstacle files")
+    return variants
+
+
+def published_cell_stats(root, name: str, grid: int, variants=None) -> dict:
+    """Mean and standard deviation of the obstacle count and occupied area (sum of polygon
+    areas) over all published variants of a cell, read from the published folder `root`
+    (or given as `variants`, the polygon lists of `_published_variants`)."""
+    if variants is None:
+        variants = _published_variants(root, name, grid)
+    counts = [len(polys) for polys in variants]
+    areas = [sum(polygon_area(p) for p in polys) for polys in variants]
     return {
         "instances": len(counts),
         "mean_count": round(float(np.mean(counts)), 3),
@@ -782,10 +789,7 @@ def _ring_mask(p: np.ndarray, radius: float) -> int:
 def extract_cell(root: Path, name: str, grid: int) -> dict:
     """The package data of one family and grid, from the published folder."""
     folder = root / "Obstacles" / f"{PUBLISHED_NAMES[name]}_{grid}"
-    variants = [read_published_obstacles(published_paths(root, name, grid, i)[0])
-                for i in _indices(folder)]
-    if not variants:
-        raise MgmmError(f"{folder}: no published obstacle files")
+    variants = _published_variants(root, name, grid)
     key = lambda p: np.round(p, 6).tobytes()
     seen = collections.Counter(k for ps in variants for k in {key(p) for p in ps})
     walls = [p for p in variants[0] if seen[key(p)] == len(variants)]
@@ -857,7 +861,7 @@ def extract_cell(root: Path, name: str, grid: int) -> dict:
         "goal_points": goal_points(root, name, grid).tolist(),
         "walls": [w.tolist() for w in walls],
         "clutter": {"counts": counts, "classes": classes, "unclassified": other},
-        "published": published_cell_stats(root, name, grid),
+        "published": published_cell_stats(root, name, grid, variants),
     }
     if radii:
         cell["rings"] = {
