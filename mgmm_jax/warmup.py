@@ -170,6 +170,8 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None)
             states = np.repeat(start[None], m, axis=0)
             certified_valid(sdf, robot, states)
             certify(sdf, robot, states)
+            if m < 1024:
+                continue  # build_roadmap pads its edge batches to >= 1024 rows (pad_pow2)
             xy = states[:, :2]
             for k in _edge_point_counts():
                 # Called as build_roadmap calls it: keywords and a Python float give the
