@@ -197,13 +197,18 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
         time_limit: seconds for the whole run, scene reading included. Every stage looks at
             the deadline between its steps (the SDF, the roadmap between its kernel calls,
             the guide per goal, the search per iteration, verification per chunk of exact
-            checks) and the run returns `solved=False`, reason "time_limit", as soon as it has
-            passed. A run's wall time is then at most the limit plus one step of the stage
-            running at the deadline: measured max(runtime - limit) = 0.0xx s over limits
-            0.02-0.5 s on the example scenes (warm kernels; see tests/test_time_limits.py),
-            more when a kernel compiles inside the run (a cold process) or a rescue lattice
-            (~0.1-0.3 s) is being built at the deadline. The search stops VERIFY_RESERVE_S
-            (at most half the limit) early so that a late solution's verification fits.
+            checks, a rescue lattice per validity batch) and the run returns `solved=False`,
+            reason "time_limit", as soon as it has passed. The wall time is then at most the
+            limit plus one step of the stage running at the deadline. Measured (warm kernels,
+            the 5 example scenes x {car DROMOS, car SequentialRRT, snake DROMOS} x limits
+            0.02-0.5 s, 180 runs each, on a 2-core machine at load 10-15): max(wall - limit)
+            = 0.044 s for a Scene object whose SDF is cached; 0.32 s from a file, where the
+            one step that does not look at the clock, building the SDF grid (~0.06 s on an
+            idle core, 0.1-0.27 s on that loaded machine), may start just before the
+            deadline. Not bounded: a kernel compiling inside the run (a cold process or a
+            new shape) and a rescue lattice's Dijkstra (~0.15 s). The search stops
+            VERIFY_RESERVE_S (at most half the limit) early so that a late solution's
+            verification fits.
         config: the planner's config (`DromosConfig`, `SequentialRRTConfig`); None: defaults.
         return_debug: also return a dict with the planner's tree / roadmap (for pictures).
 

@@ -1,8 +1,10 @@
 """Time limits honoured at every stage: a run ends within its limit plus a small bounded
-overhead (measured ~0.1 s at most with warm kernels, see `plan`'s docstring), unsolved with
-reason "time_limit" when the limit ran out.
+overhead (measured at most 0.044 s with a cached SDF and 0.32 s from a file on a loaded
+2-core machine, see `plan`'s docstring), unsolved with reason "time_limit" when the limit
+ran out.
 
-The bound asserted here is deliberately generous (a loaded 2-core machine); the kernels are
+The bound asserted here is deliberately generous (a loaded 2-core machine builds a scene's
+SDF grid, the one step that does not look at the clock, in up to ~0.3 s); the kernels are
 compiled in a fixture first, so that no compilation falls inside a timed run.
 """
 
@@ -13,13 +15,13 @@ import pytest
 from conftest import EXAMPLES
 
 import mgmm_jax as mg
-import mgmm_jax.planners as planners
+from mgmm_jax import planners
 from mgmm_jax.planning.extend import DeadlinePassed, stream_rng
 from mgmm_jax.planning.roadmap import RoadmapGuide, build_roadmap
 from mgmm_jax.planning.solution import verify
 from mgmm_jax.world.sdf import scene_sdf
 
-BOUND_S = 0.25
+BOUND_S = 0.5
 SCENES = [EXAMPLES / "random-4-000.json", EXAMPLES / "maze-9-001.json"]
 COMBOS = [("car", "dromos"), ("car", "sequential-rrt"), ("snake", "dromos")]
 
@@ -46,6 +48,19 @@ def test_runs_end_within_their_limit(path, robot, planner, warm):
             assert not sol.solved and sol.reason == "time_limit"
         if not sol.solved:
             assert len(sol.states) == 0 and sol.stats["time_limit"] == limit
+
+
+@pytest.mark.parametrize(("robot", "planner"), COMBOS)
+def test_runs_of_a_loaded_scene_end_within_their_limit(robot, planner, warm, maze_scene):
+    """A Scene object (its SDF grid cached after the first run): every stage looks at the
+    clock, so the overhead is one kernel call or one chunk of exact checks."""
+    mg.plan(maze_scene, robot, planner, seed=0, time_limit=300.0)
+    for limit in (0.001, 0.02, 0.05, 0.1, 0.3):
+        t = time.perf_counter()
+        sol = mg.plan(maze_scene, robot, planner, seed=1, time_limit=limit)
+        wall = time.perf_counter() - t
+        assert wall <= limit + BOUND_S / 2, (limit, wall, sol.stats)
+        assert sol.solved or sol.reason == "time_limit", sol.reason
 
 
 def test_roadmap_and_guide_stop_at_their_deadline(maze_scene):

@@ -25,6 +25,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from mgmm_jax.errors import RobotError
+from mgmm_jax.planning.extend import check_deadline
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid
@@ -172,7 +173,7 @@ def _heading_steps(n_theta: int):
 
 def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
                   exit_cost=None, h: float = 0.1, n_theta: int = 72,
-                  batch: int = 1 << 16) -> Lattice:
+                  batch: int = 1 << 16, deadline: float | None = None) -> Lattice:
     """The lattice of `window` = (xmin, ymin, xmax, ymax) with its cost-to-go to `goal`.
 
     The goal's states inside the window cost 0. With `exit_cost` (a function from positions
@@ -181,7 +182,8 @@ def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
     the robot out of a trap toward it (Dijkstra from one virtual source joined to them all).
 
     Cost: ~0.5 s for a 14 x 14 m window at the defaults (1.4M states), the validity kernel
-    and Dijkstra ~0.15 s each.
+    and Dijkstra ~0.15 s each. Raises DeadlinePassed (planning/extend.py) between validity
+    batches and before Dijkstra once `deadline` (a `time.perf_counter()` time) has passed.
     """
     if robot.n_trailers:
         raise RobotError(f"the lattice covers robots without trailers only, not the {robot.name} "
@@ -198,8 +200,10 @@ def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
     states[:, 0] = xs[ci_all]
     states[:, 1] = ys[cj_all]
     states[:, 2] = (flat % nt) * (2.0 * np.pi / nt)
-    valid = np.concatenate([certified_valid(sdf, robot, states[a:a + batch])
-                            for a in range(0, n, batch)])
+    valid = np.zeros(n, dtype=bool)
+    for a in range(0, n, batch):
+        check_deadline(deadline)
+        valid[a:a + batch] = certified_valid(sdf, robot, states[a:a + batch])
     del states
     ids = np.flatnonzero(valid)
     ci, cj, ck = ci_all[ids], cj_all[ids], ids % nt
@@ -233,6 +237,7 @@ def build_lattice(scene: Scene, sdf: SdfGrid, robot: Robot, goal: int, window,
     rows.append(np.full(len(src), n)), cols.append(src), w.append(np.maximum(src_w, 1e-9))
     rows, cols, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
     graph = csr_matrix((w, (rows, cols)), shape=(n + 1, n + 1))
+    check_deadline(deadline)
     if len(src) == 0:
         cost = np.full(n, np.inf)
         nxt = np.full(n, -1, dtype=np.int64)

@@ -31,7 +31,12 @@ from typing import Protocol
 
 import numpy as np
 
-from mgmm_jax.planning.extend import UNREACHABLE_CHECK_S, SearchSetup, extend_tree
+from mgmm_jax.planning.extend import (
+    UNREACHABLE_CHECK_S,
+    DeadlinePassed,
+    SearchSetup,
+    extend_tree,
+)
 from mgmm_jax.planning.lattice import Lattice, build_lattice
 from mgmm_jax.planning.roadmap import RoadmapGuide  # re-exported: it lives by the roadmap
 from mgmm_jax.planning.steer import SteerConfig
@@ -300,6 +305,7 @@ class _State:
     setup: SearchSetup
     groups: _Groups
     t0: float
+    deadline: float
     tour_seconds: float
     it: int = 0
     extensions: int = 0
@@ -391,7 +397,11 @@ def _maybe_rescue(s: _State, ids: np.ndarray) -> None:
         s.best_goals, s.last_gain_it, s.rescue = gained, s.it, None
     elif s.it - s.last_gain_it >= s.cfg.rescue_after:
         t = time.perf_counter()
-        started = _start_rescue(s)
+        try:
+            started = _start_rescue(s)
+        except DeadlinePassed:  # the lattice ran out of time: so does the search
+            s.rescue_seconds += time.perf_counter() - t
+            return
         if started is not None and started is not s.rescue:
             s.rescues += 1
             s.rescue_starts.append(s.it)
@@ -440,7 +450,8 @@ def _start_rescue(s: _State) -> _Rescue | None:
     def exit_cost(p):
         return guide.start_costs(guide.region(p))[:, goal]
 
-    lattice = build_lattice(scene, s.sdf, s.robot, goal, (*w_lo, *w_hi), exit_cost)
+    lattice = build_lattice(scene, s.sdf, s.robot, goal, (*w_lo, *w_hi), exit_cost,
+                            deadline=s.deadline)
     res = _Rescue(lattice, unreached, full, cfg)
     res.add(tree, np.flatnonzero((full & ~tree.reached[: tree.size]) == unreached))
     return res
@@ -477,7 +488,8 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         SearchResult. The clock only decides when the search stops (and, after
         `UNREACHABLE_CHECK_S`, whether an unsolvable scene is reported early): a solved
         result depends on the seed alone, whatever the machine's speed. The run ends at most
-        one iteration (a few ms), or one rescue lattice build, past the deadline.
+        one iteration (a few ms) past the deadline, or one step of a rescue lattice's build
+        (its Dijkstra, ~0.15 s).
     """
     t0 = time.perf_counter()
     deadline = deadline if deadline is not None else t0 + time_limit
@@ -486,7 +498,7 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     # The exact tour table (or heuristic) over the guide's goal distances: timed apart.
     tours = make_tour_solver(guide.goal_distances())
     s = _State(scene, sdf, robot, guide, cfg, setup, _Groups(scene.n_goals, guide, tours), t0,
-               tour_seconds=time.perf_counter() - t0,
+               deadline, tour_seconds=time.perf_counter() - t0,
                rescue_on=robot.n_trailers == 0 and cfg.rescue_share > 0.0,
                best_goals=int(np.bitwise_count(np.int64(tree.reached[0]))))
     if int(tree.reached[0]) == full:
