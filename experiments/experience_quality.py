@@ -8,8 +8,9 @@ per pair: median, p90, max, overall and per method.
 
 `--scenes DIR`: a folder of converted published scenes (`python -m mgmm_jax.convert
 ../shared/data/paper-instances DIR`); without it the environments are `make_family`
-samples. The first environment of each cell in a process pays the kernels' compilation
-(shown apart as `first s`); `s/env` is the median of the others (of all if only one).
+samples. The grouped search's kernels are compiled first (`warm s`, once per process); the
+first environment of each cell then pays the rollout's compilation (`first s`); `s/env` is
+the median of the others (of all if only one).
 """
 
 from __future__ import annotations
@@ -22,8 +23,9 @@ import time
 import numpy as np
 
 from mgmm_jax.atomic import write_text_atomic
-from mgmm_jax.memory.experiences import (METHOD_NAMES, ExperienceConfig, env_experiences,
-                                         folder_scenes, generated_scenes)
+from mgmm_jax.memory.experiences import (METHOD_NAMES, ExperienceConfig, _warm_search,
+                                         env_experiences, folder_scenes, generated_scenes)
+from mgmm_jax.robots.models import make_robot
 
 
 def _q(x) -> str:
@@ -69,6 +71,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", help="also write the rows as JSON here")
     args = ap.parse_args(argv)
+    t = time.perf_counter()
+    _warm_search(make_robot("car"))
+    print(f"warm s {time.perf_counter() - t:.1f} (the search kernels, once per process)")
     rows = [measure(c, args.envs, args.scenes, args.seed) for c in args.cells]
     print("| cell | envs | first s | s/env | rollout | prefix+rollout | search | failed | "
           "length/reference med / p90 / max |")

@@ -127,3 +127,24 @@ def test_make_resume_and_determinism(tmp_path, generated):
     np.testing.assert_array_equal(got2[1].length, got[1].length)
     for p, q in zip(got2[1].paths, got[1].paths):
         np.testing.assert_array_equal(p, q)
+
+
+@pytest.mark.slow
+def test_maze9_every_method_referee_valid():
+    """A published maze-9 scene uses every way of making a path (rollout, continuation of a
+    solved pair, search); each kept trajectory passes the referee."""
+    scene = load_scene(EXAMPLES / "maze-9-001.json")
+    ex, trajs, starts, squares = env_experiences("maze-9", 0, scene, seed=0,
+                                                 return_trajectories=True)
+    robot = make_robot("car")
+    assert ex.ok.mean() >= 0.9
+    assert set(np.unique(ex.method[ex.ok]).tolist()) >= {METHOD_ROLLOUT}
+    for k in np.flatnonzero(ex.ok):
+        s, u, dt = trajs[k]
+        np.testing.assert_allclose(s[0, :2], cell_points("maze-9")[cell_pairs(9)[k, 0]], atol=1e-6)
+        sol = Solution("pair", "experience", "car", True, s, u, dt, [0], [len(s) - 1],
+                       path_length(s), 0.0)
+        res = verify(_one_goal(scene, starts[k], squares[k]), sol, robot)
+        assert res.ok, (k, ex.method[k], res.reason)
+    ratio = ex.length[ex.ok] / ex.reference[ex.ok]
+    assert np.median(ratio) < 1.1

@@ -525,12 +525,13 @@ def _best_replica(scene: Scene, sdf: SdfGrid, robot: Robot, rep_start: np.ndarra
     return good, [c if g else None for c, g in zip(chosen, good)], start
 
 
-def _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, squares, key,
+def _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, starts, squares, key,
                     cfg: ExperienceConfig, rng) -> None:
     """Continue each pair in `left` from a solved same-source trajectory: from its state
     farthest along the pair's own path (within `prefix_tol` m of it, at least
     `prefix_gain` m along), roll out the rest of the path; a car that arrives and passes
-    the check is the pair's trajectory (prefix + rollout, METHOD_PREFIX). In place."""
+    the check is the pair's trajectory (prefix + rollout, METHOD_PREFIX). Updates trajs,
+    method and starts (the prefix's start) in place."""
     plans = []
     for i in left:
         a = int(pairs[i, 0])
@@ -563,7 +564,7 @@ def _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, square
             s0, u0, dt0 = trajs[j]
             trajs[i] = (np.concatenate([s0[:t + 1], g[0][1:]]), np.concatenate([u0[:t], g[1]]),
                         np.concatenate([dt0[:t], g[2]]))
-            method[i] = METHOD_PREFIX
+            method[i], starts[i] = METHOD_PREFIX, s0[0]
 
 
 def _fallback(scene: Scene, sdf: SdfGrid, robot: Robot, rm: Roadmap, squares, a: int, b: int,
@@ -644,13 +645,13 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
     # that a solved pair from the same point reached (a hard spot near a is then passed
     # once for all its pairs), then search one pair per source point; the rest search.
     for rnd in range(cfg.prefix_rounds + 1):
-        left = [i for i in can.tolist() if method[i] == METHOD_FAILED]
+        left = [i for i in can.tolist() if method[i] in (METHOD_FAILED, METHOD_GAVE_UP)]
         if not left:
             break
         if rnd:
-            _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, squares,
-                            jax.random.fold_in(key, rnd), cfg, rng)
-            left = [i for i in left if method[i] == METHOD_FAILED]
+            _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, starts,
+                            squares, jax.random.fold_in(key, rnd), cfg, rng)
+        left = [i for i in left if method[i] == METHOD_FAILED]  # a pair is searched once
         if rnd < cfg.prefix_rounds:
             # One search per source point, the pair with the longest reference first.
             firsts = {}
