@@ -31,6 +31,8 @@ goals_done (SequentialRRT), roadmap_edges, verify_exact_checks.
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -182,6 +184,27 @@ def planner_config(name: str, config=None):
     return config
 
 
+def _check_run_arguments(seed, time_limit) -> None:
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise MgmmError(f"seed: must be an integer >= 0, not {seed!r}")
+    if (isinstance(time_limit, bool) or not isinstance(time_limit, numbers.Real)
+            or not math.isfinite(time_limit) or time_limit <= 0):
+        raise MgmmError(f"time_limit: must be a finite number of seconds > 0, not {time_limit!r}")
+
+
+def goals_reached(tree) -> list[int]:
+    """The goals the tree's deepest node (most goals reached; the first such node) reached,
+    in the order its path reached them."""
+    reached = tree.reached[: tree.size]
+    node = int(np.argmax(np.bitwise_count(reached)))
+    idx, *_ = tree.path_to(node)
+    masks = tree.reached[idx]
+    have = int(masks[-1])
+    goals = [g for g in range(have.bit_length()) if have >> g & 1]
+    first = {g: int(np.argmax((masks >> g) & 1)) for g in goals}
+    return sorted(goals, key=lambda g: (first[g], g))
+
+
 def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "dromos",
          seed: int = 0, time_limit: float = 10.0, config=None, return_debug: bool = False):
     """Plan a trajectory that visits every goal of `scene`.
@@ -214,13 +237,17 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
 
     Returns:
         Solution (and the debug dict when asked). `stats` holds the stage times and counters
-        listed in the module doc, and `reason` when unsolved.
+        listed in the module doc, and `reason` when unsolved; an unsolved run whose
+        planner grew a tree also reports `goals_reached` (the goals its deepest node reached,
+        in order) and `goals_missing` (the others).
 
     Raises:
         SceneError: the scene file is invalid. PlanningError: the start state is invalid
-        for the robot. MgmmError: unknown robot or planner name, a config of the wrong type.
+        for the robot. MgmmError: unknown robot or planner name, a config of the wrong type,
+        a seed that is not an integer >= 0, a time limit that is not finite and > 0.
     """
     t0 = time.perf_counter()
+    _check_run_arguments(seed, time_limit)
     deadline = t0 + time_limit
     fn = _spec(planner).fn
     config = planner_config(planner, config)
@@ -235,6 +262,10 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
     start = robot.start_state(scene.start)
 
     def unsolved(reason: str, debug=None):
+        tree = (debug or {}).get("tree")
+        if tree is not None:
+            stats["goals_reached"] = goals_reached(tree)
+            stats["goals_missing"] = sorted(set(range(scene.n_goals)) - set(stats["goals_reached"]))
         sol = Solution.unsolved(scene.name, planner, robot.name, reason,
                                 time.perf_counter() - t0, robot.dx, **stats)
         return (sol, debug or {}) if return_debug else sol

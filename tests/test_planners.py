@@ -14,6 +14,7 @@ from mgmm_jax.planners import (
     DromosConfig,
     PlannerOutput,
     SequentialRRTConfig,
+    goals_reached,
     make_planner,
     planner_config,
 )
@@ -21,6 +22,7 @@ from mgmm_jax.planning.roadmap import RoadmapConfig, RoadmapGuide, build_roadmap
 from mgmm_jax.planning.rrt import RRTConfig
 from mgmm_jax.planning.search import SearchConfig, grouped_search
 from mgmm_jax.planning.solution import load_solution, verify
+from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.world.scene import scene_from_json
 from mgmm_jax.world.sdf import scene_sdf
 
@@ -172,10 +174,39 @@ def test_unsolvable_returns_reason():
         "obstacles": [{"polygon": [[10, 0], [11, 0], [11, 20], [10, 20]]}],
         "goals": [{"center": [15, 10], "half_extent": [1, 1]}],
         "start": {"state": [5.0, 10.0, 0, 0, 0]}})
-    sol = mg.plan(scene, "car", "dromos", time_limit=1.5)
+    # a far limit: a first run in this grid shape may compile for seconds, and the
+    # reachability check runs after UNREACHABLE_CHECK_S of search whatever the limit
+    sol = mg.plan(scene, "car", "dromos", time_limit=120.0)
     # the wall cuts the world in two: the search times out or proves the goal unreachable
     assert not sol.solved and sol.reason in ("time_limit", "unreachable_goal [0]")
     assert len(sol.states) == 0 and "iterations" in sol.stats
+    assert sol.stats["goals_reached"] == [] and sol.stats["goals_missing"] == [0]
+
+
+def test_goals_reached_follow_the_deepest_path():
+    tree = MotionTree(np.zeros(5, np.float32), root_reached=0b0100, capacity=8)
+    # chain root -> 1 -> 2 -> 3 reaching goal 2 (at the root), then 0, then 3; node 4 off the
+    # root reaches goal 1 only
+    states = np.zeros((2, 4, 5), np.float32)
+    masks = np.array([[0b0101, 0b0101, 0b1101], [0b0110, 0, 0]], np.int64)
+    tree.add_chains(np.array([0, 0]), states, np.zeros((2, 3, 2)), np.full((2, 3), 0.1),
+                    np.array([3, 1]), masks)
+    assert goals_reached(tree) == [2, 0, 3]
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"seed": -1}, "seed: must be an integer >= 0, not -1"),
+    ({"seed": 1.5}, "seed: must be an integer"),
+    ({"seed": True}, "seed: must be an integer"),
+    ({"time_limit": 0.0}, "time_limit: must be a finite number of seconds > 0, not 0.0"),
+    ({"time_limit": float("inf")}, "time_limit: must be a finite"),
+    ({"time_limit": float("nan")}, "time_limit: must be a finite"),
+    ({"time_limit": "10"}, "time_limit: must be a finite"),
+])
+def test_run_arguments_are_checked(kwargs, match):
+    with pytest.raises(mg.MgmmError, match=match):
+        mg.plan(SMALL, "car", "dromos", **kwargs)
+    assert mg.plan(SMALL, "car", "dromos", seed=np.int64(0), time_limit=1e-3).reason == "time_limit"
 
 
 def test_cli_plans_and_writes(tmp_path):
