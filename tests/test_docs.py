@@ -82,7 +82,7 @@ def test_api_reference_builds_without_warnings(tmp_path):
         pytest.skip("pdoc is not installed (pip install -e '.[dev]')")
     out = tmp_path / "api"
     run = subprocess.run([sys.executable, str(ROOT / "docs" / "build_api.py"), str(out)],
-                         capture_output=True, text=True, cwd=ROOT, timeout=300)
+                         capture_output=True, text=True, cwd=ROOT, timeout=300, check=False)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "warning" not in run.stderr.lower(), run.stderr[-3000:]
     for page in ("index.html", "mgmm_jax.html", "mgmm_jax/world/scene.html",

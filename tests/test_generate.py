@@ -74,7 +74,7 @@ def test_module_runs_without_runtime_warning(tmp_path):
     run = subprocess.run(
         [sys.executable, "-W", "error::RuntimeWarning", "-m", "mgmm_jax.generate",
          "--family", "storage", "--grid", "3", "--seeds", "0-1", "--out", str(out)],
-        capture_output=True, text=True, cwd=ROOT, timeout=300)
+        capture_output=True, text=True, cwd=ROOT, timeout=300, check=False)
     assert run.returncode == 0, run.stderr
     assert "RuntimeWarning" not in run.stderr
     assert sorted(p.name for p in out.iterdir()) == ["storage-9-gen-00000.json",
