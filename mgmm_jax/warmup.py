@@ -140,9 +140,13 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None)
 
     Builds the SDF of a small built-in scene (the packaged example random-4-000, in the
     published 50 x 50 m world), runs the validity and certification kernels at every row
-    bucket and the roadmap's edge check at every bucket and point count, then plans that
-    scene once per planner (steering, search and verification kernels). Scenes whose world
-    is not 50 x 50 m have another grid shape and compile once more in their first run.
+    bucket and the roadmap's edge check at every bucket it can reach and every point count,
+    then plans that scene once per planner (steering, search and verification kernels).
+    Scenes whose world is not 50 x 50 m have another grid shape and compile once more in
+    their first run (pass such a scene as `scene` to warm those shapes instead).
+
+    Cost (car, dromos; the 2-core VM shared by ~7 jobs, so noisy): 3.8-4.3 s wall, 1.3-1.4 s
+    CPU with the persistent cache warm, most of it tracing `steer_iteration`; 20-35 s cold.
 
     Args:
         robot: "car", "snake" or a Robot.
