@@ -6,30 +6,46 @@ One environment is made in batches, not one search at a time:
 
 1. one SDF grid and ONE roadmap whose goals are all P points (`build_roadmap` on a scene
    that starts at point 0 and has every point as a goal): Dijkstra gives every point's
-   shortest-path tree, so every pair's reference path and distance at once;
-2. a batched *rollout*: every pair's car starts at rest at a, heading toward its path, and
-   follows its own roadmap shortest path to b. Every iteration is ONE steering-kernel call
-   (`steer_iteration`) for all K = P(P-1) pairs still driving, each toward the point
-   `lookahead` metres ahead of its progress along its path (progress moves forward only and
-   at most `window` metres per iteration, so a car never skips to a later part of a path
-   that folds back near it). A pair is done when its car enters b's goal square; a pair
-   that makes no progress for `stall_iters` iterations, or runs out of iterations, stops;
+   shortest-path tree, so every pair's reference path and distance at once. The paths
+   the cars follow come from the same roadmap without the edges too narrow for the car's
+   certified footprint (`drivable_roadmap`; the roadmap's own edge check clears only a
+   disc of the half-width);
+2. a batched *rollout*: every pair sends `len(replicas)` cars (starting forward or
+   backward, two lookaheads) from rest at a along its path to b. Every iteration is ONE
+   steering-kernel call (`steer_iteration`) for all cars still driving, each toward the
+   point `lookahead` metres ahead of its progress along its path (progress moves forward
+   only and at most `window` metres per iteration, so a car never skips to a later part of
+   a path that folds back near it). A car is done when it enters b's goal square; a stuck
+   car is rewound and goes on in the other direction, a few times. The pair keeps its
+   shortest car that arrived;
 3. every trajectory is checked like the referee (`verify`): controls and durations in
    bounds, each state the RK4 integration of the one before (float64), every state and 20
    sub-steps of every step valid (SDF certificate, pymunk for the rest), the end in b's
    goal square; all pairs in one batched check;
-4. the pairs the rollout did not bring home fall back to the real grouped search of DROMOS
-   (`grouped_search` on a one-goal scene start=a, goal=b, guided by the shared roadmap
-   restricted to goal b), checked the same way; pairs that still fail are kept as
-   `ok=False`.
+4. the pairs left are, in a few rounds, continued from a solved pair of the same source
+   (from its state farthest along the left pair's own path, then a rollout of the rest:
+   a hard spot near a is passed once for all of a's pairs), and one pair per source
+   point per round falls back to the real grouped search of DROMOS (`grouped_search` on a
+   one-goal scene start=a, goal=b, guided by the shared roadmap restricted to goal b),
+   checked the same way; pairs that still fail are kept as `ok=False`.
 
-No long detours: a rollout path follows the roadmap's shortest path by construction, and the
-measured ratio length / reference is in experiments/experience_quality.py.
+`method` records which way each path was made (METHOD_NAMES).
+
+No long detours: rollout paths follow the car-drivable roadmap's shortest path by
+construction; a continuation's prefix must stay within `prefix_detour` of the path's length
+to where it joins; search paths are the longest (measured in
+experiments/experience_quality.py, ratio length / reference). The stored path is the
+trajectory's xy polyline (no loop trimming: a trimmed trajectory would no longer be
+dynamically feasible).
 
 b -> a is planned, not reused reversed: the time-reversed a -> b trajectory (v -> -v,
 steering rate -> -rate) is dynamically feasible, but it starts where a -> b ended, inside
 b's square with the car moving, not at rest at point b; and the rollout of all K pairs is
 one kernel call per iteration anyway, so the reversal would save little.
+
+Determinism: the same seed and scene give the same experiences, except where a fallback
+search hits its time limit (`search_time`) on one run and not on another (a heavily loaded
+machine); the search's kernels are compiled before its first run for that reason.
 
 Environments come from a folder of `mgmm-scene/1` files (the published instances converted
 with `python -m mgmm_jax.convert`) or, without one, from `make_family(family).sample(grid,
