@@ -23,7 +23,8 @@ import numpy as np
 
 from mgmm_jax.errors import MgmmError
 
-TINY = dict(experiences=4, steps=6, variants=2, batch=4, centroid_variants=2, eval_every=3)
+TINY = dict(experiences=4, steps=6, variants=2, batch=4, centroid_variants=2, eval_every=3,
+            holdout=0.25)
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -1,0 +1,151 @@
+"""Memory bundles (round trip, refusals) and retrieval (`predict`)."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+
+import jax
+import numpy as np
+import pytest
+from memory_fixture import fixture_experiences, small_memory
+
+import mgmm_jax as mg
+from mgmm_jax.errors import MgmmError
+from mgmm_jax.memory.bundle import load_memory, memory_arrays, save_memory
+from mgmm_jax.memory.encoder import encode_pair, pair_params
+from mgmm_jax.memory.raster import raster_scene
+from mgmm_jax.memory.retrieval import pair_index
+
+
+@pytest.fixture(scope="module")
+def mem_and_file(tmp_path_factory):
+    mem, exps, data, cfg = small_memory()
+    path = save_memory(mem, tmp_path_factory.mktemp("bundle") / "random-4.npz")
+    return mem, exps, path
+
+
+def test_predict_matches_a_per_pair_reference(mem_and_file):
+    mem, exps, path = mem_and_file
+    loaded = load_memory(path)
+    scene = exps[1].scene
+    pred = loaded.predict(scene, k=3)
+    p = len(loaded.points)
+    assert pred.distances.shape == (p, p) and np.all(np.diag(pred.distances) == 0)
+    assert pred.seconds > 0
+    img = raster_scene(scene, loaded.raster)[None]
+    for (a, b) in loaded.pairs:
+        k = pair_index(a, b, p)
+        lat = np.asarray(encode_pair(pair_params(loaded.params, k, loaded.encoder), img,
+                                     loaded.encoder))[0]
+        d = np.linalg.norm(loaded.centroids[k] - lat, axis=1)
+        d[~loaded.cvalid[k]] = np.inf
+        order = np.argsort(d, kind="stable")[:3]
+        order = order[np.isfinite(d[order])]
+        np.testing.assert_array_equal(pred.top[k][pred.top[k] >= 0][:1], order[:1])
+        np.testing.assert_allclose(np.sort(d[order]), np.sort(pred.latent_distance[k][:len(order)]),
+                                   rtol=1e-3, atol=1e-4)
+        near5 = np.argsort(d, kind="stable")[:5]
+        near5 = near5[np.isfinite(d[near5])]
+        np.testing.assert_allclose(pred.distances[a, b], np.mean(loaded.lengths[k, near5]),
+                                   rtol=1e-5)
+        paths = pred.paths(a, b)
+        assert 1 <= len(paths) <= 3
+        for q in paths:
+            assert np.linalg.norm(q[0] - loaded.points[a]) < 1.5
+            assert np.linalg.norm(q[-1] - loaded.points[b]) < 1.5
+
+
+def test_round_trip_keeps_everything(mem_and_file):
+    mem, exps, path = mem_and_file
+    loaded = load_memory(path)
+    assert loaded.cell == "random-4" and loaded.robot == "car"
+    assert loaded.latent == mem.latent
+    np.testing.assert_array_equal(loaded.points, mem.points)
+    np.testing.assert_array_equal(loaded.cvalid, mem.cvalid)
+    np.testing.assert_allclose(loaded.centroids, mem.centroids, atol=2e-3, rtol=2e-3)
+    np.testing.assert_allclose(loaded.path_xy, mem.path_xy)
+    a = jax.tree_util.tree_leaves(loaded.params)
+    b = jax.tree_util.tree_leaves(mem.params)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y, atol=2e-3, rtol=2e-3)  # float16 storage
+    assert "versions" in loaded.meta
+    # mg.load_memory is the same function (lazy top-level name).
+    assert mg.load_memory(path).cell == "random-4"
+
+
+def _rewrite(src, dst, change):
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {n: z[n] for n in z.files}
+    change(arrays)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    dst.write_bytes(buf.getvalue())
+    return dst
+
+
+def test_refusals_name_the_file_and_reason(mem_and_file, tmp_path):
+    _, _, path = mem_and_file
+    data = path.read_bytes()
+    cases = {}
+    cases["missing"] = (tmp_path / "nope.npz", "no such file")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    cases["empty"] = (tmp_path / "empty.npz", "empty")
+    (tmp_path / "trunc.npz").write_bytes(data[: len(data) // 2])
+    cases["truncated"] = (tmp_path / "trunc.npz", "corrupted")
+    flipped = bytearray(data)
+    flipped[len(data) // 3] ^= 0x01
+    (tmp_path / "flip.npz").write_bytes(bytes(flipped))
+    cases["flipped"] = (tmp_path / "flip.npz", "corrupted")
+    cases["format"] = (_rewrite(path, tmp_path / "fmt.npz",
+                                lambda a: a.update(format=np.array("mgmm-experiences/1"))),
+                       "format")
+    cases["newer"] = (_rewrite(path, tmp_path / "new.npz",
+                               lambda a: a.update(version=np.array(2))), "newer")
+
+    def tamper(a):
+        a["lengths"] = a["lengths"] + 1.0
+
+    cases["checksum"] = (_rewrite(path, tmp_path / "sum.npz", tamper), "checksum")
+    (tmp_path / "text.npz").write_text("not a bundle")
+    cases["text"] = (tmp_path / "text.npz", "corrupted")
+    for name, (p, reason) in cases.items():
+        with pytest.raises(MgmmError) as err:
+            load_memory(p)
+        msg = str(err.value)
+        assert str(p) in msg and reason in msg, (name, msg)
+
+
+def test_no_pickle_is_loaded(mem_and_file, tmp_path):
+    _, _, path = mem_and_file
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {n: z[n] for n in z.files}
+    arrays["meta"] = np.array([{"evil": 1}], dtype=object)  # an object array is a pickle
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    bad = tmp_path / "pickle.npz"
+    bad.write_bytes(buf.getvalue())
+    with zipfile.ZipFile(bad) as zf:
+        assert "meta.npy" in zf.namelist()
+    with pytest.raises(MgmmError) as err:
+        load_memory(bad)
+    assert str(bad) in str(err.value)
+
+
+def test_predict_refuses_another_goal_layout(mem_and_file, example_scenes):
+    mem, _, _ = mem_and_file
+    scene = example_scenes["maze-9-001"]
+    with pytest.raises(MgmmError) as err:
+        mem.predict(scene)
+    msg = str(err.value)
+    assert scene.name in msg and "random-4" in msg and "not a point" in msg
+
+
+def test_cell_name_without_a_shipped_bundle_says_how_to_train(tmp_path, monkeypatch):
+    from mgmm_jax.memory import bundle
+
+    monkeypatch.setattr(bundle, "DATA_DIR", tmp_path)
+    with pytest.raises(MgmmError) as err:
+        load_memory("maze-9")
+    assert "maze-9" in str(err.value) and "python -m mgmm_jax.train" in str(err.value)
