@@ -228,8 +228,9 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
             = 0.044 s for a Scene object whose SDF is cached; 0.32 s from a file, where the
             one step that does not look at the clock, building the SDF grid (~0.06 s on an
             idle core, 0.1-0.27 s on that loaded machine), may start just before the
-            deadline. Not bounded: a kernel compiling inside the run (a cold process or a
-            new shape) and a rescue lattice's Dijkstra (~0.15 s). The search stops
+            deadline. Other steps that do not look at the clock: the exact tour table
+            (~0.04 s at 16 goals) and a rescue lattice's Dijkstra (~0.15 s). Not bounded: a
+            kernel compiling inside the run (a cold process or a new shape). The search stops
             VERIFY_RESERVE_S (at most half the limit) early so that a late solution's
             verification fits.
         config: the planner's config (`DromosConfig`, `SequentialRRTConfig`); None: defaults.
