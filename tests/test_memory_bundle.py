@@ -64,7 +64,7 @@ def test_round_trip_keeps_everything(mem_and_file):
     np.testing.assert_array_equal(loaded.points, mem.points)
     np.testing.assert_array_equal(loaded.cvalid, mem.cvalid)
     np.testing.assert_allclose(loaded.centroids, mem.centroids, atol=2e-3, rtol=2e-3)
-    np.testing.assert_allclose(loaded.path_xy, mem.path_xy)
+    np.testing.assert_allclose(loaded.path_xy, mem.path_xy, atol=1e-3)  # uint16 steps
     a = jax.tree_util.tree_leaves(loaded.params)
     b = jax.tree_util.tree_leaves(mem.params)
     assert len(a) == len(b)

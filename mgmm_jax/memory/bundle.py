@@ -3,7 +3,7 @@
 Contents: `format` ("mgmm-memory"), `version` (int), `meta` (JSON text: cell, robot, latent
 size, encoder and raster settings, package versions, training facts), `points` (the cell's
 fingerprint), the parameters as float16 arrays named `param/<path>`, centroids (float16),
-cluster validity, lengths, and the paths (float32 xy with offsets), plus `checksum`: the
+cluster validity, lengths, and the paths (xy quantized to uint16, with offsets), plus `checksum`: the
 sha256 of every other entry (name, dtype, shape, bytes, in name order). Loading refuses, with
 an MgmmError naming the file and the reason: a missing, empty, truncated or corrupted file
 (the zip CRC or the checksum), another format, a newer version, or missing entries.
@@ -48,6 +48,22 @@ def _digest(arrays: dict) -> str:
     return h.hexdigest()
 
 
+# Paths are stored as uint16 over [-5, 55] m (0.9 mm steps): half of float32, and better
+# than float16's 3 cm steps at the far side of the 50 m world.
+_Q_LO, _Q_SPAN = -5.0, 60.0
+
+
+def _quantize(xy) -> np.ndarray:
+    q = np.round((np.asarray(xy, np.float64) - _Q_LO) / _Q_SPAN * 65535.0)
+    return np.clip(q, 0, 65535).astype(np.uint16)
+
+
+def _dequantize(q) -> np.ndarray:
+    if q.dtype != np.uint16:
+        raise ValueError(f"path_xy has dtype {q.dtype}, expected uint16")
+    return (q.astype(np.float64) / 65535.0 * _Q_SPAN + _Q_LO).astype(np.float32)
+
+
 def _versions() -> dict:
     import flax
     import jax
@@ -79,7 +95,7 @@ def memory_arrays(mem: Memory) -> dict:
            "cvalid": np.asarray(mem.cvalid, bool),
            "lengths": np.asarray(mem.lengths, np.float32),
            "path_offsets": np.asarray(mem.path_offsets, np.int64),
-           "path_xy": np.asarray(mem.path_xy, np.float32)}
+           "path_xy": _quantize(mem.path_xy)}
     for name, leaf in traverse_util.flatten_dict(mem.params, sep="/").items():
         out[f"param/{name}"] = np.asarray(leaf, np.float16)
     out["checksum"] = np.array(_digest(out))
@@ -157,7 +173,7 @@ def load_memory(source) -> Memory:
                      cvalid=arrays["cvalid"].astype(bool),
                      lengths=arrays["lengths"].astype(np.float32),
                      path_offsets=arrays["path_offsets"].astype(np.int64),
-                     path_xy=arrays["path_xy"].astype(np.float32),
+                     path_xy=_dequantize(arrays["path_xy"]),
                      combine=str(meta.get("combine", "mean5")),
                      meta=dict(meta.get("info", {}), versions=meta.get("versions", {})))
     except (KeyError, ValueError, TypeError) as exc:

@@ -29,14 +29,15 @@ class EncoderConfig:
         latent: D, size of each pair's latent space.
         channels: conv channels of the trunk.
         proj: width of the shared projection (shared kind).
-        hidden: width of each pair's head (shared kind).
+        hidden: width of each pair's head (shared kind; 16 keeps a 240-pair bundle under
+            5 MB: 0.62 M head parameters in float16).
     """
 
     kind: str = "shared"
     latent: int = 30
     channels: tuple = (8, 16, 32)
     proj: int = 128
-    hidden: int = 32
+    hidden: int = 16
 
     def __post_init__(self):
         if self.kind not in KINDS:
