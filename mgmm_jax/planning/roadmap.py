@@ -134,7 +134,31 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
     """
     verts = sample_states(scene, sdf, robot, cfg.samples, rng, cfg.sample_batch,
                           cfg.headings, deadline)[:, :2]
-    xy = np.concatenate([verts, scene.start[None, :2], scene.goals[:, :2]])
+    return connect_roadmap(scene, sdf, robot, verts, cfg, deadline)
+
+
+# The edge-length classes of the roadmap's edge check (one kernel call each, so short edges
+# do not pay for the longest).
+EDGE_CLASSES = ((0.0, 2.0), (2.0, 4.0), (4.0, np.inf))
+
+
+def connect_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, verts: np.ndarray,
+                    cfg: RoadmapConfig = RoadmapConfig(), deadline: float | None = None,
+                    classes=EDGE_CLASSES, extra_edges: np.ndarray | None = None,
+                    extra_weights: np.ndarray | None = None) -> Roadmap:
+    """A roadmap over given vertex positions: kNN edges checked on the SDF grid, Dijkstra
+    from every goal (the start and goal centres are appended as the last vertices).
+
+    Args:
+        verts: f64[N,2] vertex positions (valid for the robot; not checked here).
+        classes: (lo, hi) edge-length classes, one batched edge check each.
+        extra_edges: i64[M,2] edges (indices into verts + start + goals) kept unchecked,
+            with extra_weights f64[M]: the motion map's stand-in paths.
+
+    Raises DeadlinePassed between its kernel calls once `deadline` has passed.
+    """
+    xy = np.concatenate([np.asarray(verts, np.float64).reshape(-1, 2), scene.start[None, :2],
+                         scene.goals[:, :2]])
     g = scene.n_goals
     start_vertex = len(xy) - g - 1
     goal_vertex = np.arange(len(xy) - g, len(xy))
@@ -154,10 +178,9 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
     if len(pairs):
         a, b = xy[pairs[:, 0]], xy[pairs[:, 1]]
         n_points = int(np.ceil(cfg.max_edge / cfg.edge_step)) + 1
-        # Bucket edges by length so short ones do not pay for the longest.
         lengths = np.linalg.norm(b - a, axis=1)
         ok = np.zeros(len(pairs), dtype=bool)
-        for lo, hi in ((0.0, 2.0), (2.0, 4.0), (4.0, np.inf)):
+        for lo, hi in classes:
             sel = np.flatnonzero((lengths >= lo) & (lengths < hi))
             if len(sel) == 0:
                 continue
@@ -171,12 +194,23 @@ def build_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, rng: np.random.Gener
         pairs = pairs[ok]
         w = np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=1)
     else:
+        pairs = np.zeros((0, 2), np.int64)
         w = np.zeros(0)
     check_deadline(deadline)
     n = len(xy)
-    graph = csr_matrix((np.concatenate([w, w]),
-                        (np.concatenate([pairs[:, 0], pairs[:, 1]]),
-                         np.concatenate([pairs[:, 1], pairs[:, 0]]))), shape=(n, n))
+    ga, gb, gw = pairs[:, 0], pairs[:, 1], w
+    if extra_edges is not None and len(extra_edges):
+        ee = np.asarray(extra_edges, np.int64).reshape(-1, 2)
+        ga, gb = np.concatenate([ga, ee[:, 0]]), np.concatenate([gb, ee[:, 1]])
+        gw = np.concatenate([gw, np.asarray(extra_weights, np.float64)])
+    r, c, v = np.concatenate([ga, gb]), np.concatenate([gb, ga]), np.concatenate([gw, gw])
+    if extra_edges is not None and len(extra_edges):
+        # csr_matrix would sum an extra edge that repeats a checked one: keep the minimum.
+        order = np.lexsort((v, c, r))
+        r, c, v = r[order], c[order], v[order]
+        first = np.concatenate([[True], (r[1:] != r[:-1]) | (c[1:] != c[:-1])])
+        r, c, v = r[first], c[first], v[first]
+    graph = csr_matrix((v, (r, c)), shape=(n, n))
     dist_g, pred = dijkstra(graph, directed=False, indices=goal_vertex, return_predecessors=True)
     return Roadmap(xy=xy, edges=pairs, goal_vertex=goal_vertex, start_vertex=start_vertex,
                    dist=dist_g, pred=pred, kd=kd)
