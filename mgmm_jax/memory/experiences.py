@@ -82,10 +82,7 @@ from mgmm_jax.world.scene import Scene, load_scene
 from mgmm_jax.world.sdf import (SdfGrid, certified_valid, certify, pad_pow2, scene_sdf,
                                 sdf_lookup)
 
-try:  # H1's refactor moves the guide next to the roadmap; either home works.
-    from mgmm_jax.planning.roadmap import RoadmapGuide
-except ImportError:  # pragma: no cover
-    from mgmm_jax.planning.search import RoadmapGuide
+from mgmm_jax.planning.roadmap import RoadmapGuide
 
 METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_PREFIX = 0, 1, 2, 3
 METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search",
