@@ -7,8 +7,8 @@ from conftest import EXAMPLES
 import mgmm_jax as mg
 from mgmm_jax.errors import RobotError
 from mgmm_jax.planning.lattice import build_lattice
-from mgmm_jax.planning.roadmap import build_roadmap
-from mgmm_jax.planning.search import RoadmapGuide, SearchConfig, grouped_search
+from mgmm_jax.planning.roadmap import RoadmapGuide, build_roadmap
+from mgmm_jax.planning.search import SearchConfig, grouped_search
 from mgmm_jax.planning.steer import SteerConfig, steer_iteration
 from mgmm_jax.world.scene import scene_from_json
 from mgmm_jax.world.sdf import scene_sdf

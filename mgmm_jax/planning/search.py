@@ -38,7 +38,6 @@ from mgmm_jax.planning.extend import (
     extend_tree,
 )
 from mgmm_jax.planning.lattice import Lattice, build_lattice
-from mgmm_jax.planning.roadmap import RoadmapGuide  # re-exported: it lives by the roadmap
 from mgmm_jax.planning.steer import SteerConfig
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
@@ -522,5 +521,4 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     return _result(s, reason="time_limit")
 
 
-__all__ = ["Guide", "RoadmapGuide", "SearchConfig", "SearchResult", "SearchSetup", "extend_tree",
-           "grouped_search"]
+__all__ = ["Guide", "SearchConfig", "SearchResult", "grouped_search"]
