@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from mgmm_jax.errors import MgmmError, PlanningError
+from mgmm_jax.memory.guide import MapConfig, MemoryGuide, predict_and_map, resolve_memory
 from mgmm_jax.planning.extend import DeadlinePassed, check_deadline, stream_rng
 from mgmm_jax.planning.roadmap import RoadmapConfig, RoadmapGuide, build_roadmap
 from mgmm_jax.planning.rrt import RRTConfig, sequential_rrt
@@ -67,6 +68,19 @@ class SequentialRRTConfig:
 
     roadmap: RoadmapConfig = RoadmapConfig()  # noqa: RUF009
     rrt: RRTConfig = RRTConfig()  # noqa: RUF009
+
+
+@dataclasses.dataclass(frozen=True)
+class MgmmConfig:
+    """MGMM: the motion memory (a `Memory`, a bundle path, or None for the shipped bundle of
+    the scene's cell), the retrieved paths per pair (k), the motion map, the guide's
+    waypoint lookahead (m) and the grouped search (the same as DROMOS's)."""
+
+    memory: object = None
+    k: int = 5
+    map: MapConfig = MapConfig()  # noqa: RUF009
+    search: SearchConfig = SearchConfig()  # noqa: RUF009
+    lookahead: float = 5.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +155,33 @@ def _sequential_rrt(scene, sdf, robot, start, seed, deadline,
     return PlannerOutput((res.states, res.controls, res.dt), "", stats, debug)
 
 
+def _mgmm(scene, sdf, robot, start, seed, deadline, config: MgmmConfig) -> PlannerOutput:
+    # The memory is resolved inside the run: a bundle read for the first time is paid here.
+    stats: dict = {}
+    t = time.perf_counter()
+    memory = resolve_memory(scene, config.memory)
+    stats["time_memory_load"] = time.perf_counter() - t
+    try:
+        mmap = predict_and_map(scene, sdf, robot, memory, config.k,
+                               stream_rng(seed, "roadmap"), config.map, deadline, stats)
+        t = time.perf_counter()
+        guide = MemoryGuide(mmap, config.lookahead, deadline)
+        stats["time_guide"] = time.perf_counter() - t
+        check_deadline(deadline)
+    except DeadlinePassed:
+        return PlannerOutput(None, "time_limit", stats)
+    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, config.search,
+                         deadline=deadline)
+    stats.update(time_tours=res.tour_seconds, time_search=res.seconds,
+                 iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
+                 extensions=res.extensions, rescues=res.rescues, time_rescue=res.rescue_seconds)
+    debug = {"tree": res.tree, "roadmap": mmap.roadmap, "motion_map": mmap}
+    if not res.solved:
+        return PlannerOutput(None, res.reason, stats, debug)
+    _, states, controls, dt = res.tree.path_to(res.node)
+    return PlannerOutput((states, controls, dt), "", stats, debug)
+
+
 @dataclasses.dataclass(frozen=True)
 class _Planner:
     fn: Callable[..., PlannerOutput]
@@ -148,7 +189,8 @@ class _Planner:
 
 
 PLANNERS = {"dromos": _Planner(_dromos, DromosConfig),
-            "sequential-rrt": _Planner(_sequential_rrt, SequentialRRTConfig)}
+            "sequential-rrt": _Planner(_sequential_rrt, SequentialRRTConfig),
+            "mgmm": _Planner(_mgmm, MgmmConfig)}
 PLANNER_NAMES = tuple(PLANNERS)
 
 # The search stops this long (at most half the limit) before the deadline, so that the exact
@@ -206,7 +248,8 @@ def goals_reached(tree) -> list[int]:
 
 
 def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "dromos",
-         seed: int = 0, time_limit: float = 10.0, config=None, return_debug: bool = False):
+         seed: int = 0, time_limit: float = 10.0, config=None, return_debug: bool = False,
+         memory=None):
     """Plan a trajectory that visits every goal of `scene`.
 
     Args:
@@ -252,6 +295,10 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
     deadline = t0 + time_limit
     fn = _spec(planner).fn
     config = planner_config(planner, config)
+    if memory is not None:
+        if not isinstance(config, MgmmConfig):
+            raise MgmmError(f"memory: only the mgmm planner reads a motion memory, not {planner!r}")
+        config = dataclasses.replace(config, memory=memory)
     stats: dict = {"seed": seed, "time_limit": time_limit}
     if not isinstance(scene, Scene):
         scene = load_scene(scene)

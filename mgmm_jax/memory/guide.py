@@ -1,0 +1,366 @@
+"""The MGMM guide: a motion map grown around the memory's retrieved paths (the seed's
+GenerateMotionMap) and the `Guide` the grouped search follows over it.
+
+    pred = memory.predict(scene)                 # CallMMemory: every pair in one call
+    mmap = motion_map(scene, sdf, robot, pred, rng, MapConfig())
+    guide = MemoryGuide(mmap, lookahead=5.0)     # for planning.search.grouped_search
+
+The motion map (`motion_map`):
+
+1. Every retrieved path the scene needs (start -> goal and goal -> goal, the top
+   `MapConfig.paths` of each) is resampled every `spacing` m; around every `every`-th
+   point, `tries` positions are drawn in a disc of `radius` m with the path's heading, and
+   the first `keep` valid ones are kept (the published code: every second point, 10 tries in
+   a 4 m disc, 2 states kept). All tries of all paths go through ONE validity call
+   (`world.sdf.certified_valid`).
+2. The kept positions are thinned to one per `thin` m grid cell (the paths of a scene's
+   pairs share corridors), capped at `max_vertices`, and joined to their nearest
+   neighbours; the edges are checked on the SDF grid in ONE batched call, and Dijkstra runs
+   from every goal (`planning.roadmap.connect_roadmap`: the map is a `Roadmap`).
+3. Where the map does not connect two of the scene's points, the retrieved top-1 path
+   stands in (the seed: "we call the motion memory again to use the predicted trajectory as
+   an alternative path"): its points become vertices joined along the path by unchecked
+   edges, and Dijkstra runs once more; the pair's entry of the cost table is then the
+   memory's predicted distance instead of the map's.
+
+The cost table (`MotionMap.costs`, the tours' input) is the map's shortest distance where
+the map connects a pair and the predicted distance where it does not. `MemoryGuide` is a
+`RoadmapGuide` over the map (waypoints `lookahead` m ahead along the map's path, which
+runs along the stand-in path where the map was cut) with that cost table.
+
+Arrows point down: planners.py -> memory/ -> planning/.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mgmm_jax.errors import MgmmError
+from mgmm_jax.memory.dataset import cell_points
+from mgmm_jax.memory.retrieval import POINT_TOL, Memory, Prediction
+from mgmm_jax.planning.extend import check_deadline
+from mgmm_jax.planning.roadmap import Roadmap, RoadmapConfig, RoadmapGuide, connect_roadmap
+from mgmm_jax.robots.models import Robot
+from mgmm_jax.world.scene import Scene
+from mgmm_jax.world.sdf import SdfGrid, certified_valid
+
+CELLS = tuple(f"{f}-{p}" for f in ("random", "curve", "maze", "storage") for p in (4, 9, 16))
+
+
+@dataclasses.dataclass(frozen=True)
+class MapConfig:
+    """The motion map's settings (see the module doc).
+
+    Attributes:
+        paths: retrieved paths per pair the map samples around (best first).
+        spacing: m between the points of a resampled retrieved path.
+        every: sample around every `every`-th point.
+        tries: positions drawn per sampled point; keep: at most this many valid ones kept.
+        radius: m, the disc the tries are drawn in (2 m: a 4 m disc).
+        thin: m, one vertex per grid cell of this side.
+        max_vertices: cap on the map's sampled vertices (an even random subset beyond it).
+        neighbors, max_edge, edge_step: the kNN edges (m) and their check spacing (m). At
+            max_edge 4 m the check shares its compiled kernel with the roadmap's 2-4 m class.
+        stand_in_step: m between the vertices of a stand-in (retrieved) path.
+    """
+
+    paths: int = 1
+    spacing: float = 1.0
+    every: int = 2
+    tries: int = 10
+    keep: int = 2
+    radius: float = 2.0
+    thin: float = 0.75
+    max_vertices: int = 3000
+    neighbors: int = 15
+    max_edge: float = 4.0
+    edge_step: float = 0.2
+    stand_in_step: float = 1.0
+
+
+@dataclasses.dataclass
+class MotionMap:
+    """A scene's motion map.
+
+    Attributes:
+        roadmap: the map as a `Roadmap` (its vertices: sampled ones, then stand-in path
+            points, then the start and the goals), with Dijkstra from every goal over the
+            checked edges and the stand-in paths.
+        costs: f64[G,G] goal i -> goal j: map distance, or the predicted distance where the
+            map has no path.
+        start_costs: f64[G] start -> goal, the same way.
+        cut: (i, j) scene-point pairs (0 = start, 1+g = goal g) the map did not connect
+            (each unordered pair once), whose retrieved path stands in.
+        stand_ins: the stand-in polylines f64[n,2], one per `cut` pair.
+        map_vertices: sampled vertices; samples: positions tried; checked_edges: kept
+            checked edges.
+        order: i64[G+1] the memory point of the start and of each goal.
+    """
+
+    roadmap: Roadmap
+    costs: np.ndarray
+    start_costs: np.ndarray
+    cut: list
+    stand_ins: list
+    map_vertices: int
+    samples: int
+    checked_edges: int
+    order: np.ndarray
+
+
+@functools.lru_cache(maxsize=None)
+def _points(cell: str) -> np.ndarray:
+    return cell_points(cell)
+
+
+def scene_points(scene: Scene) -> np.ndarray:
+    """f64[G+1,2]: the scene's start and goal centres."""
+    return np.concatenate([np.asarray(scene.start, np.float64)[None, :2],
+                           np.asarray(scene.goals, np.float64)[:, :2]])
+
+
+def scene_cell(scene: Scene) -> str | None:
+    """The cell whose fixed points are exactly the scene's start and goal centres (within
+    `retrieval.POINT_TOL`), or None."""
+    pos = scene_points(scene)
+    for cell in CELLS:
+        pts = _points(cell)
+        if len(pts) != len(pos):
+            continue
+        d = np.linalg.norm(pos[:, None, :] - pts[None, :, :], axis=-1)
+        near = d.min(axis=1) <= POINT_TOL
+        if near.all() and len(set(d.argmin(axis=1).tolist())) == len(pts):
+            return cell
+    return None
+
+
+def train_command(cell: str, out) -> str:
+    return f"python -m mgmm_jax.train --cell {cell} --out {out}"
+
+
+_LOADED: dict = {}
+
+
+def _load_cached(path: Path) -> Memory:
+    """`load_memory`, memoized per (file, mtime, size): a bundle is read once per process."""
+    from mgmm_jax.memory.bundle import load_memory
+
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size)
+    if key not in _LOADED:
+        _LOADED[key] = load_memory(path)
+    return _LOADED[key]
+
+
+def resolve_memory(scene: Scene, memory=None) -> Memory:
+    """The memory for `scene`: `memory` itself (a Memory), the bundle at a path, or (None)
+    the shipped bundle of the scene's cell (`mgmm_jax/data/memory/<cell>.npz`).
+
+    Raises:
+        MgmmError: the scene matches no cell; its cell has no shipped bundle (the message
+            gives the `python -m mgmm_jax.train` command that makes it); the bundle is
+            refused by `load_memory`.
+    """
+    if isinstance(memory, Memory):
+        return memory
+    if memory is not None:
+        from mgmm_jax.memory.bundle import resolve
+
+        path = resolve(memory)
+        if not path.is_file():
+            raise MgmmError(f"memory bundle {path}: no such file")
+        return _load_cached(path)
+    from mgmm_jax.memory.bundle import DATA_DIR
+
+    cell = scene_cell(scene)
+    if cell is None:
+        raise MgmmError(
+            f"scene {scene.name!r}: its start and {scene.n_goals} goals match the fixed points "
+            "of no cell (random, curve, maze or storage with 4, 9 or 16 points), so there is "
+            "no shipped memory for it; give memory=<bundle> (--memory), trained with "
+            "python -m mgmm_jax.train --cell <cell> --scenes <folder of such scenes>")
+    path = DATA_DIR / f"{cell}.npz"
+    if not path.is_file():
+        raise MgmmError(f"scene {scene.name!r} is cell {cell}, which has no shipped memory "
+                        f"({path}); make it with {train_command(cell, path)}")
+    return _load_cached(path)
+
+
+def _resample_with_heading(xy: np.ndarray, spacing: float):
+    """(f64[n,2] points every `spacing` m along the polyline, f64[n] its heading there)."""
+    xy = np.asarray(xy, np.float64)
+    seg = np.diff(xy, axis=0)
+    ln = np.linalg.norm(seg, axis=1)
+    keep = ln > 1e-9
+    if not keep.any():
+        return xy[:1], np.zeros(1)
+    seg, ln = seg[keep], ln[keep]
+    xy = np.concatenate([xy[:1], xy[1:][keep]])
+    s = np.concatenate([[0.0], np.cumsum(ln)])
+    t = np.arange(0.0, s[-1] + 1e-9, spacing)
+    idx = np.clip(np.searchsorted(s, t, side="right") - 1, 0, len(seg) - 1)
+    frac = ((t - s[idx]) / ln[idx])[:, None]
+    return xy[idx] + frac * seg[idx], np.arctan2(seg[idx, 1], seg[idx, 0])
+
+
+def _needed_pairs(n_points: int) -> np.ndarray:
+    """i64[M,2] scene-point pairs (i, j) the tours use: start -> goal, goal -> goal."""
+    i, j = np.meshgrid(np.arange(n_points), np.arange(1, n_points), indexing="ij")
+    keep = i != j
+    return np.stack([i[keep], j[keep]], axis=1)
+
+
+def _sample_around(sdf: SdfGrid, robot: Robot, paths: list, rng: np.random.Generator,
+                   cfg: MapConfig):
+    """(f64[N,2] kept positions, tried count): the map's samples around `paths`, all tries in
+    one validity call."""
+    pts, hd = [], []
+    for xy in paths:
+        if len(xy) < 2:
+            continue
+        p, h = _resample_with_heading(xy, cfg.spacing)
+        pts.append(p[:: cfg.every])
+        hd.append(h[:: cfg.every])
+    if not pts:
+        return np.zeros((0, 2)), 0
+    pts, hd = np.concatenate(pts), np.concatenate(hd)
+    n, t = len(pts), cfg.tries
+    r = cfg.radius * np.sqrt(rng.uniform(0.0, 1.0, (n, t)))
+    a = rng.uniform(-np.pi, np.pi, (n, t))
+    s = np.zeros((n, t, robot.dx))
+    s[..., 0] = pts[:, None, 0] + r * np.cos(a)
+    s[..., 1] = pts[:, None, 1] + r * np.sin(a)
+    s[..., 2] = hd[:, None]
+    s[..., 5:] = s[..., 2:3]
+    ok = certified_valid(sdf, robot, s.reshape(-1, robot.dx)).reshape(n, t)
+    ok = ok & (np.cumsum(ok, axis=1) <= cfg.keep)
+    return s[ok][:, :2], n * t
+
+
+def _thin(xy: np.ndarray, cell: float, cap: int, rng: np.random.Generator) -> np.ndarray:
+    """One position per `cell` grid square (the first drawn), at most `cap` (random subset)."""
+    if len(xy) == 0:
+        return xy
+    key = np.floor(xy / cell).astype(np.int64)
+    key = key[:, 0] * 1_000_003 + key[:, 1]
+    _, first = np.unique(key, return_index=True)
+    xy = xy[np.sort(first)]
+    if len(xy) > cap:
+        xy = xy[np.sort(rng.choice(len(xy), cap, replace=False))]
+    return xy
+
+
+def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
+               rng: np.random.Generator, cfg: MapConfig = MapConfig(),
+               deadline: float | None = None) -> MotionMap:
+    """GenerateMotionMap: the scene's motion map around the retrieved paths (module doc).
+
+    Args:
+        pred: the memory's prediction for this scene (`Memory.predict`).
+        rng: the map's sampler (the seed's "roadmap" stream: the map stands where DROMOS's
+            roadmap would).
+
+    Raises:
+        DeadlinePassed: between its kernel calls once `deadline` has passed.
+    """
+    order = pred.memory.match(scene)
+    n_pts = len(order)
+    need = _needed_pairs(n_pts)
+    paths = []
+    for i, j in need.tolist():
+        paths += pred.paths(order[i], order[j])[: cfg.paths]
+    check_deadline(deadline)
+    kept, tried = _sample_around(sdf, robot, paths, rng, cfg)
+    verts = _thin(kept, cfg.thin, cfg.max_vertices, rng)
+    check_deadline(deadline)
+    rcfg = RoadmapConfig(neighbors=cfg.neighbors, edge_step=cfg.edge_step, max_edge=cfg.max_edge)
+    classes = ((0.0, np.inf),)
+    rm = connect_roadmap(scene, sdf, robot, verts, rcfg, deadline, classes=classes)
+    checked = len(rm.edges)
+    g = scene.n_goals
+    point_vertex = np.concatenate([[rm.start_vertex], rm.goal_vertex])
+    # dist_map[i, j]: map distance from scene point i to scene point j (undirected).
+    dist_map = rm.dist[:, point_vertex].T  # [G+1, G]: point i -> goal j
+    table = np.zeros((n_pts, n_pts))
+    table[:, 1:] = dist_map
+    predicted = pred.distances[order[:, None], order[None, :]]
+    cut, stand_ins = [], []
+    for i, j in need.tolist():
+        if np.isfinite(table[i, j]):
+            continue
+        if i < j or i == 0:  # each unordered pair once (the map is undirected)
+            cut.append((i, j))
+    if cut:
+        chains, weights, pts = [], [], []
+        base = len(verts)
+        for i, j in cut:
+            cand = pred.paths(order[i], order[j])
+            line = cand[0] if cand else np.stack([scene_points(scene)[i],
+                                                  scene_points(scene)[j]])
+            p, _ = _resample_with_heading(line, cfg.stand_in_step)
+            inner = p[1:]
+            if len(inner) and np.linalg.norm(inner[-1] - line[-1]) < 0.5 * cfg.stand_in_step:
+                inner = inner[:-1]
+            stand_ins.append(np.concatenate([line[:1], inner, line[-1:]]))
+            ids = list(range(base, base + len(inner)))
+            base += len(inner)
+            pts.append(inner)
+            chains.append((i, j, ids))
+        pts = np.concatenate(pts) if pts else np.zeros((0, 2))
+        n_v = len(verts) + len(pts)
+        start_v = n_v
+        goal_v = n_v + 1 + np.arange(g)
+        pv = np.concatenate([[start_v], goal_v])
+        allxy = np.concatenate([verts, pts, scene_points(scene)])
+        ee, ww = [], []
+        for i, j, ids in chains:
+            seq = [int(pv[i]), *ids, int(pv[j])]
+            for a, b in zip(seq[:-1], seq[1:]):
+                ee.append((a, b))
+                ww.append(float(np.linalg.norm(allxy[a] - allxy[b])))
+        check_deadline(deadline)
+        rm = connect_roadmap(scene, sdf, robot, np.concatenate([verts, pts]), rcfg, deadline,
+                             classes=classes, extra_edges=np.asarray(ee, np.int64),
+                             extra_weights=np.asarray(ww))
+    costs = np.where(np.isfinite(table), table, predicted)
+    return MotionMap(roadmap=rm, costs=costs[1:, 1:].copy(), start_costs=costs[0, 1:].copy(),
+                     cut=cut, stand_ins=stand_ins, map_vertices=len(verts), samples=tried,
+                     checked_edges=checked, order=order)
+
+
+class MemoryGuide(RoadmapGuide):
+    """The MGMM guide: a `RoadmapGuide` over the motion map (its waypoints run along the
+    map's path, or the stand-in path where the map was cut, `lookahead` m ahead) whose goal
+    distances are the map's cost table (predicted distances where the map was cut). It
+    implements the `Guide` protocol of `planning/search.py`.
+
+    Raises DeadlinePassed between goals once `deadline` has passed.
+    """
+
+    def __init__(self, mmap: MotionMap, lookahead: float = 5.0, deadline: float | None = None):
+        super().__init__(mmap.roadmap, lookahead, deadline)
+        self.map = mmap
+
+    def goal_distances(self) -> np.ndarray:
+        return self.map.costs.copy()
+
+
+def predict_and_map(scene: Scene, sdf: SdfGrid, robot: Robot, memory: Memory, k: int,
+                    rng: np.random.Generator, cfg: MapConfig, deadline: float | None,
+                    stats: dict) -> MotionMap:
+    """CallMMemory then GenerateMotionMap, timed into stats["time_memory"] / ["time_map"]."""
+    t = time.perf_counter()
+    pred = memory.predict(scene, k=k)
+    stats["time_memory"] = time.perf_counter() - t
+    check_deadline(deadline)
+    t = time.perf_counter()
+    mmap = motion_map(scene, sdf, robot, pred, rng, cfg, deadline)
+    stats["time_map"] = time.perf_counter() - t
+    stats.update(map_vertices=mmap.map_vertices, map_edges=mmap.checked_edges,
+                 map_samples=mmap.samples, map_cut=len(mmap.cut), memory_cell=memory.cell)
+    return mmap
