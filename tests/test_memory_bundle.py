@@ -149,3 +149,21 @@ def test_cell_name_without_a_shipped_bundle_says_how_to_train(tmp_path, monkeypa
     with pytest.raises(MgmmError) as err:
         load_memory("maze-9")
     assert "maze-9" in str(err.value) and "python -m mgmm_jax.train" in str(err.value)
+
+
+def test_rerank_orders_candidates_by_their_clearance(mem_and_file):
+    mem, exps, path = mem_and_file
+    loaded = load_memory(path)
+    scene = exps[2].scene
+    plain = loaded.predict(scene, k=3)
+    ranked = loaded.predict(scene, k=3, rerank=8)
+    from mgmm_jax.memory.metrics import clear_share
+    from mgmm_jax.world.sdf import scene_sdf
+
+    sdf = scene_sdf(scene)
+    better = 0
+    for a, b in loaded.pairs:
+        pr, pp = ranked.paths(a, b), plain.paths(a, b)
+        assert pr and pp  # never an empty answer, even with fewer clusters than rerank
+        better += clear_share(scene, pr[0], sdf=sdf) >= clear_share(scene, pp[0], sdf=sdf) - 0.05
+    assert better >= 0.75 * len(loaded.pairs)

@@ -48,6 +48,26 @@ def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: R
     return idx, -neg, lat
 
 
+@functools.partial(jax.jit, static_argnames=("rcfg",))
+def candidate_clearance(geom, idx, check, cmask, rcfg: RasterConfig):
+    """f32[K,k] share of each candidate path's check points with no obstacle sample in
+    their 3 x 3 fine-pixel window (~0.35-0.7 m) in the scene itself.
+
+    idx i32[K,k] candidates; check f32[K,C,L,2], cmask bool[K,C,L] cluster check points.
+    """
+    from mgmm_jax.memory.augment import path_pixels, windows
+    from mgmm_jax.memory.raster import fine_occupancy, identity_moves
+
+    rot, shift = identity_moves(geom)
+    occ = fine_occupancy(geom, rot, shift, rcfg.fine)
+    win = windows(occ[None], 1)[1, 0]
+    pts = jnp.take_along_axis(check, idx[:, :, None, None], axis=1)  # K,k,L,2
+    m = jnp.take_along_axis(cmask, idx[:, :, None], axis=1)
+    ij = path_pixels(pts.reshape((-1,) + pts.shape[2:]), geom, rcfg.fine).reshape(pts.shape)
+    hit = win[ij[..., 1], ij[..., 0]] & m
+    return 1.0 - jnp.sum(hit, -1) / jnp.maximum(jnp.sum(m, -1), 1)
+
+
 @dataclasses.dataclass(frozen=True)
 class Prediction:
     """Every pair's retrieval for one scene.
@@ -106,6 +126,7 @@ class Memory:
 
     def __post_init__(self):
         self._device = None
+        self._check = None
 
     @property
     def latent(self) -> int:
@@ -168,8 +189,30 @@ class Memory:
         raise MgmmError(f"memory {self.cell}: unknown distance combination {combine!r} "
                         "(top1 or mean<n>)")
 
-    def predict(self, scene: Scene, k: int = 5, combine: str | None = None) -> Prediction:
-        """Retrieve every pair's k best experiences for a scene (see the module doc)."""
+    def _checks(self):
+        """(f32[K,C,L,2], bool[K,C,L]) every cluster path at 0.5 m, for `rerank`."""
+        if getattr(self, "_check", None) is None:
+            from mgmm_jax.memory.training import resample
+
+            k, c = self.cvalid.shape
+            res = [resample(self.path(i, j), 0.5) if self.cvalid[i, j] else np.zeros((0, 2))
+                   for i in range(k) for j in range(c)]
+            n = max(64, -(-max(len(r) for r in res) // 64) * 64)
+            pts = np.zeros((k * c, n, 2), np.float32)
+            m = np.zeros((k * c, n), bool)
+            for i, r in enumerate(res):
+                pts[i, :len(r)], m[i, :len(r)] = r, True
+            self._check = jax.device_put((pts.reshape(k, c, n, 2), m.reshape(k, c, n)))
+        return self._check
+
+    def predict(self, scene: Scene, k: int = 5, combine: str | None = None,
+                rerank: int = 0) -> Prediction:
+        """Retrieve every pair's k best experiences for a scene (see the module doc).
+
+        rerank: if > k, take that many nearest clusters and order them by how clear their
+            path is in the scene's own occupancy grid (then by latent distance) before
+            keeping k: a check of the retrieved paths, not part of the seed's retrieval.
+        """
         t0 = time.perf_counter()
         self.match(scene)
         if k < 1:
@@ -180,7 +223,15 @@ class Memory:
         kq = min(max(kk, n_comb), self.centroids.shape[1])
         geom = scene_geometry(scene, self.raster)
         params, cents, cvalid = self._dev()
+        kq = min(max(kq, int(rerank)), self.centroids.shape[1])
         idx, dist, _ = retrieve_kernel(params, geom, cents, cvalid, self.encoder, self.raster, kq)
+        if rerank:
+            check, cmask = self._checks()
+            clear = candidate_clearance(geom, idx, check, cmask, self.raster)
+            clear = jnp.where(jnp.isfinite(dist), clear, -1.0)  # padding (fewer clusters) last
+            order = jnp.lexsort((dist, -jnp.round(clear, 2)), axis=-1)
+            idx = jnp.take_along_axis(idx, order, axis=1)
+            dist = jnp.take_along_axis(dist, order, axis=1)
         idx, dist = np.asarray(idx).astype(np.int64), np.asarray(dist, np.float64)
         idx = np.where(np.isfinite(dist), idx, -1)
         flat = self.combined(idx, combine)
