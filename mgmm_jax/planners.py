@@ -192,6 +192,8 @@ PLANNERS = {"dromos": _Planner(_dromos, DromosConfig),
             "sequential-rrt": _Planner(_sequential_rrt, SequentialRRTConfig),
             "mgmm": _Planner(_mgmm, MgmmConfig)}
 PLANNER_NAMES = tuple(PLANNERS)
+# The planners that need no motion memory (mgmm reads one: tests/test_mgmm.py).
+CLASSICAL_PLANNERS = ("dromos", "sequential-rrt")
 
 # The search stops this long (at most half the limit) before the deadline, so that the exact
 # verification of a solution found late still fits in the limit (it takes ~5-50 ms warm).

@@ -11,6 +11,7 @@ from conftest import EXAMPLES
 
 import mgmm_jax as mg
 from mgmm_jax.planners import (
+    CLASSICAL_PLANNERS,
     DromosConfig,
     PlannerOutput,
     SequentialRRTConfig,
@@ -37,12 +38,12 @@ STAGES = ("time_load", "time_sdf", "time_roadmap", "time_guide", "time_tours", "
 def warm_planners():
     """Every planner and robot planned once first, so that no test below spends its time
     limit compiling kernels."""
-    for planner in mg.PLANNER_NAMES:
+    for planner in CLASSICAL_PLANNERS:
         for robot in mg.ROBOT_NAMES:
             mg.plan(SMALL, robot, planner, seed=0, time_limit=300.0)
 
 
-@pytest.mark.parametrize("planner", mg.PLANNER_NAMES)
+@pytest.mark.parametrize("planner", CLASSICAL_PLANNERS)
 @pytest.mark.parametrize("robot", mg.ROBOT_NAMES)
 def test_every_planner_and_robot(planner, robot, warm_planners):
     """Every planner solves the easy 3-goal example with every robot (a seed fixed, a
@@ -96,7 +97,7 @@ def test_planner_functions_return_typed_output(warm_planners, example_scenes):
     scene = example_scenes["random-4-000"]
     robot = mg.make_robot("car")
     start = robot.start_state(scene.start)
-    for name in mg.PLANNER_NAMES:
+    for name in CLASSICAL_PLANNERS:
         out = make_planner(name)(scene, scene_sdf(scene), robot, start, 1,
                                  time.perf_counter() + 60.0, planner_config(name))
         assert isinstance(out, PlannerOutput) and out.reason == ""
@@ -258,7 +259,7 @@ def test_provably_unreachable_goal_stops_early():
         "start": {"state": [5.0, 5.0, 0, 0, 0]}})
     robot = mg.make_robot("car")
     assert unreachable_goals(scene, scene_sdf(scene), robot) == [1]
-    for planner in mg.PLANNER_NAMES:
+    for planner in CLASSICAL_PLANNERS:
         # a far limit (a first run in a new grid shape may compile for seconds): the check
         # runs after UNREACHABLE_CHECK_S of search whatever the limit
         sol = mg.plan(scene, robot, planner, time_limit=120.0)

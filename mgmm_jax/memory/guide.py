@@ -57,7 +57,10 @@ class MapConfig:
     """The motion map's settings (see the module doc).
 
     Attributes:
-        paths: retrieved paths per pair the map samples around (best first).
+        paths: retrieved paths per pair the map samples around (best first). The seed
+            samples around the top-1 only; around the top 5 the map was cut on 0 of 20
+            held-out random-4 scenes of a barely trained memory (top-1: 9 of 20) at about
+            the same map time, ~2.7x the vertices (~600).
         spacing: m between the points of a resampled retrieved path.
         every: sample around every `every`-th point.
         tries: positions drawn per sampled point; keep: at most this many valid ones kept.
@@ -69,7 +72,7 @@ class MapConfig:
         stand_in_step: m between the vertices of a stand-in (retrieved) path.
     """
 
-    paths: int = 1
+    paths: int = 5
     spacing: float = 1.0
     every: int = 2
     tries: int = 10
