@@ -135,7 +135,18 @@ def _edge_point_counts() -> list[int]:
                    for hi in (2.0, 4.0, math.inf)})
 
 
-def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None) -> WarmupReport:
+def warm_scene_for(memory):
+    """A scene of `memory`'s cell that no benchmark plans (a generated environment of a far
+    seed), for compiling the memory's retrieval at its shapes."""
+    from mgmm_jax.memory.dataset import parse_cell
+    from mgmm_jax.world.families import make_family
+
+    family, grid = parse_cell(memory.cell)
+    return make_family(family).sample(grid, 987_654)
+
+
+def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None,
+                 memory=None) -> WarmupReport:
     """Compile every kernel a `plan` of `robot` with `planners` uses, at its bucketed shapes.
 
     Builds the SDF of a small built-in scene (the packaged example random-4-000, in the
@@ -152,6 +163,9 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None)
         robot: "car", "snake" or a Robot.
         planners: names from PLANNER_NAMES.
         scene: the warm-up scene (a Scene or a path); default the packaged example.
+        memory: for "mgmm": the Memory whose retrieval to compile (its plan runs on a
+            generated scene of its cell, `warm_scene_for`); None: the shipped memory of the
+            warm-up scene's cell, skipped (logged) when there is none.
 
     Returns:
         WarmupReport (seconds, and the compilations it caused).
@@ -183,7 +197,16 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None)
                 map_rows(functools.partial(_edge_clear, sdf, radius=half_width(robot),
                                            n_points=k), xy, xy + 1.0)
         for name in planners:
-            plan(scene, robot, name, seed=0, time_limit=30.0)
+            if name != "mgmm":
+                plan(scene, robot, name, seed=0, time_limit=30.0)
+                continue
+            from mgmm_jax.errors import MgmmError
+
+            try:
+                plan(warm_scene_for(memory) if memory is not None else scene, robot, name,
+                     seed=0, time_limit=30.0, memory=memory)
+            except MgmmError as exc:  # no memory to warm: the timed run will say so
+                log.info("warm-up of mgmm skipped: %s", exc)
     report = WarmupReport(time.perf_counter() - t0, clog)
     log.info("warm-up of %s %s: %.2f s, %d executables (%.2f s compiling or reading the "
              "persistent cache: %d hits, %d misses)", robot.name, ",".join(planners),
