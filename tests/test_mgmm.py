@@ -243,3 +243,28 @@ def test_shipped_memories_connect_the_example_scenes(example):
     mmap, _ = _map(scene, mem)
     assert mmap.cut == []
     assert np.all(np.isfinite(mmap.costs))
+
+
+def test_bench_runs_mgmm_beside_dromos(memory, held_out, tmp_path):
+    """`python -m mgmm_jax.bench --planners mgmm dromos --memory FILE`: one row per run, the
+    memory and map stage columns filled for mgmm only; a scene of no cell is a refused row."""
+    import csv
+
+    from mgmm_jax import bench
+    from mgmm_jax.world.scene import save_scene
+
+    path = bundle.save_memory(memory, tmp_path / "random-4.npz")
+    d = tmp_path / "scenes"
+    d.mkdir()
+    save_scene(held_out[0], d / "a.json")
+    out = tmp_path / "r.csv"
+    argv = ["--scenes", str(d), "--planners", "mgmm", "dromos", "--robots", "car", "--seeds",
+            "0", "--time-limit", "120", "--workers", "1", "--no-pin", "--out", str(out),
+            "--no-summary", "--memory", str(path)]
+    assert bench.main(argv) == 0
+    with open(out, newline="") as fh:
+        rows = {r["planner"]: r for r in csv.DictReader(fh)}
+    assert set(rows) == {"mgmm", "dromos"}
+    assert rows["mgmm"]["solved"] == "1" and rows["dromos"]["solved"] == "1"
+    assert float(rows["mgmm"]["time_memory"]) > 0 and float(rows["mgmm"]["time_map"]) > 0
+    assert rows["dromos"]["time_memory"] == "" and rows["dromos"]["time_map"] == ""

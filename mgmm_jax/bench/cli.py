@@ -54,6 +54,9 @@ def parser() -> argparse.ArgumentParser:
                           "the folder holds)")
     ap.add_argument("--planners", nargs="+", choices=planner_names(), default=["dromos"],
                     help="planners to run (default: dromos)")
+    ap.add_argument("--memory", metavar="BUNDLE",
+                    help="mgmm: a memory bundle file or cell name for every scene (default: "
+                         "the shipped memory of each scene's cell)")
     ap.add_argument("--robots", nargs="+", choices=ROBOTS, default=["car"], help="robots (default: car)")
     ap.add_argument("--seeds", nargs="+", default=["0"], metavar="S",
                     help="planner seeds, values and ranges: `--seeds 0-4` is five seeds "
@@ -194,7 +197,8 @@ def bench(args, log=None) -> int:
         try:
             runs = run_tasks(todo, args.time_limit, executor=args.executor, workers=workers,
                              pin=not args.no_pin, ray_address=args.ray_address,
-                             hang_s=args.hang_timeout, warmup=not args.no_warmup)
+                             hang_s=args.hang_timeout, warmup=not args.no_warmup,
+                             memory=args.memory)
             with contextlib.closing(runs):  # ^C: the workers stop here, not at collection
                 for task, row, tb in runs:
                     out.append(row)

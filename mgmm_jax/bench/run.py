@@ -38,6 +38,7 @@ class Job:
     task: Task
     time_limit: float
     warmup: bool = True
+    memory: str | None = None  # mgmm: a bundle path or cell name (None: the scene's cell's)
 
 
 def _core() -> int | str:
@@ -75,15 +76,27 @@ def run_task(job: Job) -> dict:
     if t_load >= limit:
         row.update(solved=0, reason=TIME_LIMIT, runtime_s=fmt(t_load))
         return row
+    memory, warm_key = None, combo
+    if task.planner == "mgmm":
+        # The memory is read outside the clock (once per worker and bundle) and its kernels
+        # warmed per cell: a model loaded once, as the published C++ had its network.
+        from mgmm_jax.memory.guide import resolve_memory
+
+        try:
+            memory = resolve_memory(scene, job.memory)
+        except mg.MgmmError as exc:
+            row.update(solved=0, reason=REFUSED, error=error_line(exc), runtime_s=fmt(t_load))
+            return row
+        warm_key = (*combo, memory.cell)
     compile_s = None
-    if job.warmup and combo not in _WARMED:
+    if job.warmup and warm_key not in _WARMED:
         from mgmm_jax.warmup import warm_kernels
 
-        compile_s = warm_kernels(task.robot, (task.planner,)).seconds
-        _WARMED.add(combo)
+        compile_s = warm_kernels(task.robot, (task.planner,), memory=memory).seconds
+        _WARMED.add(warm_key)
     t_plan = time.perf_counter()
     try:
-        sol = mg.plan(scene, task.robot, task.planner, task.seed, limit - t_load)
+        sol = mg.plan(scene, task.robot, task.planner, task.seed, limit - t_load, memory=memory)
     except mg.PlanningError as exc:
         row.update(solved=0, reason=REFUSED, error=error_line(exc),
                    runtime_s=fmt(t_load + time.perf_counter() - t_plan))
@@ -109,15 +122,15 @@ def task_row(task: Task, fields: dict) -> dict:
 def run_tasks(tasks: list[Task], time_limit: float, *, executor: str = "process",
               workers: int | None = None, pin: bool = True, ray_address: str | None = None,
               hang_s: float | None = None,
-              warmup: bool = True) -> Iterator[tuple[Task, dict, str]]:
+              warmup: bool = True, memory: str | None = None) -> Iterator[tuple[Task, dict, str]]:
     """(task, row, traceback) per finished run, in completion order.
 
-    `warmup`: see `Job`. A run whose worker raised, died or hung past `hang_s` (default: the time limit +
+    `warmup`, `memory`: see `Job`. A run whose worker raised, died or hung past `hang_s` (default: the time limit +
     HANG_GRACE_S) is a row too: reason "crashed", the message in `error`, and the
     traceback (if any) as the third item, for the log.
     """
     hang_s = time_limit + HANG_GRACE_S if hang_s is None else hang_s
-    jobs = [Job(t, time_limit, warmup) for t in tasks]
+    jobs = [Job(t, time_limit, warmup, memory) for t in tasks]
     for out in map_tasks(run_task, jobs, executor=executor, workers=workers, timeout_s=hang_s,
                          ray_address=ray_address, pin=pin):
         task = tasks[out.index]
