@@ -4,6 +4,11 @@
                       configured by `DromosConfig`
     sequential-rrt  = goals in one tour order from the root (over roadmap distances), then a
                       kinodynamic RRT to each in turn (planning/rrt.py); `SequentialRRTConfig`
+    mgmm            = the motion memory's prediction for every pair (CallMMemory), a motion
+                      map around the retrieved paths (GenerateMotionMap) and the same grouped
+                      search with a `MemoryGuide` (memory/guide.py); `MgmmConfig`, or
+                      `plan(..., memory=)`: a Memory, a bundle path, or None for the shipped
+                      memory of the scene's cell
 
 A planner function takes (scene, sdf, robot, start, seed, deadline, config) and returns a
 `PlannerOutput`. Every solved result has passed `verify` (exact geometry) before `plan`
@@ -17,15 +22,23 @@ absent when its stage did not run):
     time_load     reading the scene file (0 when a Scene was given)
     time_sdf      the signed-distance grid
     time_roadmap  roadmap sampling, edge checks and Dijkstra from every goal
-    time_guide    the guide's precompute (RoadmapGuide's waypoint table)
+    time_memory_load  mgmm: resolving the memory (reading its bundle the first time a
+                  process uses it; ~0 after, and 0 for a Memory given)
+    time_memory   mgmm: the memory's prediction for every pair of the scene (`Prediction.seconds`
+                  plus the call)
+    time_map      mgmm: the motion map: samples near the retrieved paths, edge checks,
+                  Dijkstra from every goal, stand-in paths where the map was cut
+    time_guide    the guide's precompute (RoadmapGuide's / MemoryGuide's waypoint table)
     time_tours    the tour solver: DROMOS's exact tour table over the guide's goal distances,
                   SequentialRRT's root tour
     time_search   the tree search itself (tours excluded; rescues included)
     time_rescue   the part of time_search spent building rescue lattices
     time_verify   the exact verification of the result
 
-and counters: iterations, tree_size, extensions, groups (DROMOS), rescues (DROMOS),
-goals_done (SequentialRRT), roadmap_edges, verify_exact_checks.
+and counters: iterations, tree_size, extensions, groups (DROMOS, MGMM), rescues (DROMOS,
+MGMM), goals_done (SequentialRRT), roadmap_edges, verify_exact_checks; MGMM: map_vertices,
+map_edges (checked edges kept), map_samples (positions tried), map_cut (pairs the map did
+not connect, whose retrieved path stood in), memory_cell.
 """
 
 from __future__ import annotations
@@ -278,8 +291,13 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
             kernel compiling inside the run (a cold process or a new shape). The search stops
             VERIFY_RESERVE_S (at most half the limit) early so that a late solution's
             verification fits.
-        config: the planner's config (`DromosConfig`, `SequentialRRTConfig`); None: defaults.
-        return_debug: also return a dict with the planner's tree / roadmap (for pictures).
+        config: the planner's config (`DromosConfig`, `SequentialRRTConfig`, `MgmmConfig`);
+            None: defaults.
+        return_debug: also return a dict with the planner's tree / roadmap (for pictures;
+            mgmm adds "motion_map").
+        memory: mgmm only: a `Memory`, a bundle path or cell name (replaces
+            `MgmmConfig.memory`); None: the config's, by default the shipped memory of the
+            scene's cell.
 
     Returns:
         Solution (and the debug dict when asked). `stats` holds the stage times and counters
@@ -290,7 +308,10 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
     Raises:
         SceneError: the scene file is invalid. PlanningError: the start state is invalid
         for the robot. MgmmError: unknown robot or planner name, a config of the wrong type,
-        a seed that is not an integer >= 0, a time limit that is not finite and > 0.
+        a seed that is not an integer >= 0, a time limit that is not finite and > 0; mgmm: a
+        scene that matches no cell, a cell with no shipped memory (the message gives the
+        `python -m mgmm_jax.train` command), a memory refused or of another cell, a memory
+        given to another planner.
     """
     t0 = time.perf_counter()
     _check_run_arguments(seed, time_limit)
