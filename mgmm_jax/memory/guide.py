@@ -211,6 +211,37 @@ def _resample_with_heading(xy: np.ndarray, spacing: float):
     return xy[idx] + frac * seg[idx], np.arctan2(seg[idx, 1], seg[idx, 0])
 
 
+def _resample_many(paths: list, step: float):
+    """(f64[n,2] points every `step` m along each polyline, from its start; f64[n] the
+    heading of the segment each lies on), all polylines at once."""
+    paths = [np.asarray(p, np.float64).reshape(-1, 2) for p in paths if len(p) >= 2]
+    if not paths:
+        return np.zeros((0, 2)), np.zeros(0)
+    xy = np.concatenate(paths)
+    pid = np.repeat(np.arange(len(paths)), [len(p) for p in paths])
+    a, b = xy[:-1], xy[1:]
+    seg = b - a
+    ln = np.linalg.norm(seg, axis=1)
+    keep = (pid[:-1] == pid[1:]) & (ln > 1e-9)
+    a, seg, ln, spid = a[keep], seg[keep], ln[keep], pid[:-1][keep]
+    if len(ln) == 0:
+        return np.zeros((0, 2)), np.zeros(0)
+    cum = np.concatenate([[0.0], np.cumsum(ln)])  # global arclength at each segment start
+    n_paths = len(paths)
+    first = np.searchsorted(spid, np.arange(n_paths), side="left")
+    last = np.searchsorted(spid, np.arange(n_paths), side="right") - 1
+    has = last >= first
+    total = np.zeros(n_paths)
+    total[has] = cum[last[has] + 1] - cum[first[has]]
+    counts = np.where(has, np.floor(total / step + 1e-9).astype(np.int64) + 1, 0)
+    owner = np.repeat(np.arange(n_paths), counts)
+    local = (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)) * step
+    g = cum[first[owner]] + local
+    idx = np.clip(np.searchsorted(cum, g, side="right") - 1, first[owner], last[owner])
+    frac = np.clip((g - cum[idx]) / ln[idx], 0.0, 1.0)[:, None]
+    return a[idx] + frac * seg[idx], np.arctan2(seg[idx, 1], seg[idx, 0])
+
+
 def _needed_pairs(n_points: int) -> np.ndarray:
     """i64[M,2] scene-point pairs (i, j) the tours use: start -> goal, goal -> goal."""
     i, j = np.meshgrid(np.arange(n_points), np.arange(1, n_points), indexing="ij")
@@ -222,16 +253,10 @@ def _sample_around(sdf: SdfGrid, robot: Robot, paths: list, rng: np.random.Gener
                    cfg: MapConfig):
     """(f64[N,2] kept positions, tried count): the map's samples around `paths`, all tries in
     one validity call."""
-    pts, hd = [], []
-    for xy in paths:
-        if len(xy) < 2:
-            continue
-        p, h = _resample_with_heading(xy, cfg.spacing)
-        pts.append(p[:: cfg.every])
-        hd.append(h[:: cfg.every])
-    if not pts:
+    # Every `every`-th point of each path resampled every `spacing` m.
+    pts, hd = _resample_many(paths, cfg.spacing * cfg.every)
+    if len(pts) == 0:
         return np.zeros((0, 2)), 0
-    pts, hd = np.concatenate(pts), np.concatenate(hd)
     n, t = len(pts), cfg.tries
     r = cfg.radius * np.sqrt(rng.uniform(0.0, 1.0, (n, t)))
     a = rng.uniform(-np.pi, np.pi, (n, t))
