@@ -60,7 +60,12 @@ class MapConfig:
         paths: retrieved paths per pair the map samples around (best first). The seed
             samples around the top-1 only; around the top 5 the map was cut on 0 of 20
             held-out random-4 scenes of a barely trained memory (top-1: 9 of 20) at about
-            the same map time, ~2.7x the vertices (~600).
+            the same map time. With a memory trained on 40 environments (published
+            instances 100-115, one unpinned process, noisy): random-4 top-5 cut 0 of 16
+            scenes, median plan 0.130 s, length 80.5 m; top-2: cut 3, 0.158 s, 87.4 m;
+            top-1: cut 12, 0.193 s, 99.9 m (DROMOS 0.149 s, 79.6 m); maze-9 top-5 0.204 s,
+            top-2 0.145 s, top-1 0.149 s (one unsolved), DROMOS 0.195 s; none cut. Where
+            the map is cut, the stand-in path crosses obstacles and misleads the tree.
         spacing: m between the points of a resampled retrieved path.
         every: sample around every `every`-th point.
         tries: positions drawn per sampled point; keep: at most this many valid ones kept.
@@ -78,7 +83,7 @@ class MapConfig:
     tries: int = 10
     keep: int = 2
     radius: float = 2.0
-    thin: float = 0.75
+    thin: float = 1.0
     max_vertices: int = 3000
     neighbors: int = 15
     max_edge: float = 4.0
