@@ -268,3 +268,21 @@ def test_bench_runs_mgmm_beside_dromos(memory, held_out, tmp_path):
     assert rows["mgmm"]["solved"] == "1" and rows["dromos"]["solved"] == "1"
     assert float(rows["mgmm"]["time_memory"]) > 0 and float(rows["mgmm"]["time_map"]) > 0
     assert rows["dromos"]["time_memory"] == "" and rows["dromos"]["time_map"] == ""
+
+
+def test_bench_refuses_a_scene_of_another_cell(memory, tmp_path):
+    """A memory given for every scene refuses, as a row with the reason, a scene of another
+    cell (the run does not crash)."""
+    import csv
+
+    from mgmm_jax import bench
+
+    path = bundle.save_memory(memory, tmp_path / "random-4.npz")
+    out = tmp_path / "r.csv"
+    argv = ["--scenes", str(EXAMPLES / "maze-9-001.json"), "--planners", "mgmm", "--robots",
+            "car", "--seeds", "0", "--time-limit", "30", "--workers", "1", "--no-pin",
+            "--out", str(out), "--no-summary", "--memory", str(path)]
+    assert bench.main(argv) == 0
+    with open(out, newline="") as fh:
+        (row,) = list(csv.DictReader(fh))
+    assert row["reason"] == "refused" and "not a point of memory random-4" in row["error"]

@@ -172,17 +172,18 @@ def resolve_memory(scene: Scene, memory=None) -> Memory:
     Raises:
         MgmmError: the scene matches no cell; its cell has no shipped bundle (the message
             gives the `python -m mgmm_jax.train` command that makes it); the bundle is
-            refused by `load_memory`.
+            refused by `load_memory`; a given memory is of another cell (`Memory.match`).
     """
-    if isinstance(memory, Memory):
-        return memory
     if memory is not None:
-        from mgmm_jax.memory.bundle import resolve
+        if not isinstance(memory, Memory):
+            from mgmm_jax.memory.bundle import resolve
 
-        path = resolve(memory)
-        if not path.is_file():
-            raise MgmmError(f"memory bundle {path}: no such file")
-        return _load_cached(path)
+            path = resolve(memory)
+            if not path.is_file():
+                raise MgmmError(f"memory bundle {path}: no such file")
+            memory = _load_cached(path)
+        memory.match(scene)  # a memory of another cell: MgmmError naming the first point
+        return memory
     from mgmm_jax.memory.bundle import DATA_DIR
 
     cell = scene_cell(scene)
