@@ -36,18 +36,23 @@ def _parser() -> argparse.ArgumentParser:
     from mgmm_jax.planners import PLANNER_NAMES
     from mgmm_jax.robots import ROBOT_NAMES
 
-    ap = argparse.ArgumentParser(prog="python -m mgmm_jax.plan", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m mgmm_jax.plan", description=__doc__.split("\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("scene", nargs="?", help="mgmm-scene/1 file (default: the packaged "
                     "example maze-9-001)")
     ap.add_argument("--example", help="a packaged example scene by name: "
                     + ", ".join(sorted(p.stem for p in EXAMPLES.glob("*.json"))))
-    ap.add_argument("--planner", default="dromos", choices=PLANNER_NAMES)
-    ap.add_argument("--robot", default="car", choices=ROBOT_NAMES)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--planner", default="dromos", choices=PLANNER_NAMES,
+                    help="the planner (mgmm needs a motion memory of the scene's cell)")
+    ap.add_argument("--robot", default="car", choices=ROBOT_NAMES, help="the robot model")
+    ap.add_argument("--seed", type=int, default=0,
+                    help="an integer >= 0; the same seed gives the same solution")
     ap.add_argument("--time-limit", type=float, default=10.0,
-                    help="seconds (default 10); the limit covers reading the scene to the "
+                    help="seconds; the limit covers reading the scene to the "
                     "verified solution; kernel compilation happens before, reported apart as "
                     "compile_s")
+    ap.add_argument("--memory", help="--planner mgmm: a memory bundle file or a cell name "
+                    "(default: the shipped memory of the scene's cell)")
     ap.add_argument("--out", help="write the mgmm-solution/1 file here")
     ap.add_argument("--png", help="write a picture (tree, roadmap, tour, trajectory) here")
     ap.add_argument("--layers", default="tree,roadmap,tour,trajectory",
@@ -57,6 +62,11 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--all-cores", action="store_true",
                     help="let XLA use every core (by default the run is pinned to one core, "
                     "which measured faster for the planner's small kernels on 2 cores)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a planner setting, e.g. --set search.batch=128 --set "
+                    "roadmap.samples=2000 (repeatable; --list-settings shows them all)")
+    ap.add_argument("--list-settings", action="store_true",
+                    help="print every setting of --planner with its default, then exit")
     ap.add_argument("-v", "--verbose", action="store_true",
                     help="log the mgmm_jax loggers at INFO to stderr")
     return ap
@@ -78,11 +88,23 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     if not args.all_cores:
-        pin_to_one_core()
+        pin_to_one_core()  # before anything imports jax
+    from mgmm_jax.errors import MgmmError
+    from mgmm_jax.planners import planner_config
+    from mgmm_jax.settings import apply_settings, list_settings
+
+    try:
+        config = apply_settings(planner_config(args.planner), args.set)
+    except MgmmError as exc:
+        print(f"error: --set: {exc}", file=sys.stderr)
+        return 2
+    if args.list_settings:
+        for name, value in list_settings(config):
+            print(f"{name} = {value!r}")
+        return 0
     from mgmm_jax.cache import enable_compilation_cache
 
     enable_compilation_cache()
-    from mgmm_jax.errors import MgmmError
     from mgmm_jax.planners import plan
     from mgmm_jax.viz import parse_layers
     from mgmm_jax.world.scene import load_scene
@@ -98,16 +120,31 @@ def main(argv=None) -> int:
     path = Path(args.scene) if args.scene else EXAMPLES / f"{args.example or 'maze-9-001'}.json"
     from mgmm_jax.warmup import warm_kernels
 
+    memory = None
+    if args.memory and args.planner != "mgmm":
+        print(f"error: --memory: only --planner mgmm reads a motion memory, not "
+              f"{args.planner}", file=sys.stderr)
+        return 2
+    if args.planner == "mgmm":
+        from mgmm_jax.memory.guide import resolve_memory
+
+        # The memory is read (and its kernels compiled) before the clock, like the others.
+        try:
+            memory = resolve_memory(load_scene(path), args.memory)
+        except MgmmError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     # Compile before the clock starts: the limit is the planner's, not the compiler's.
-    compile_s = warm_kernels(args.robot, (args.planner,)).seconds
+    compile_s = warm_kernels(args.robot, (args.planner,), memory=memory).seconds
     try:
         cold = None
         if args.warm:
             t = time.perf_counter()
-            plan(path, args.robot, args.planner, args.seed, args.time_limit)
+            plan(path, args.robot, args.planner, args.seed, args.time_limit, config=config,
+                 memory=memory)
             cold = time.perf_counter() - t
         sol, debug = plan(path, args.robot, args.planner, args.seed, args.time_limit,
-                          return_debug=True)
+                          config=config, return_debug=True, memory=memory)
         scene = load_scene(path)
     except MgmmError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -126,7 +163,8 @@ def main(argv=None) -> int:
                      f"{'solved' if sol.solved else sol.reason}")
     st = sol.stats
     stages = " ".join(f"{k[5:]}={st[k]:.3f}" for k in
-                      ("time_sdf", "time_roadmap", "time_search", "time_verify") if k in st)
+                      ("time_sdf", "time_roadmap", "time_memory", "time_map", "time_search",
+                       "time_verify") if k in st)
     warm = f" (cold run {cold:.2f} s)" if cold is not None else ""
     warm += f", compile_s={compile_s:.2f}"
     if sol.solved:
