@@ -62,3 +62,24 @@ def test_cli_list_settings_and_bad_set():
     bad = _cli("--set", "search.bach=3")
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "unknown" in bad.stderr
+
+
+def test_verbose_logs_progress(warm_plan, caplog):
+    """`-v` (logging at INFO) shows the search's progress: goals reached and its end."""
+    import logging
+
+    warm_plan("dromos", "car")
+    with caplog.at_level(logging.INFO, logger="mgmm_jax"):
+        sol = mg.plan(EXAMPLES / "random-4-000.json", "car", "dromos", seed=0, time_limit=30.0)
+    assert sol.solved
+    text = caplog.text
+    assert "of 3 goals" in text and "search solved after" in text
+
+
+def test_quiet_by_default(warm_plan, caplog):
+    import logging
+
+    warm_plan("dromos", "car")
+    with caplog.at_level(logging.WARNING, logger="mgmm_jax"):
+        mg.plan(EXAMPLES / "random-4-000.json", "car", "dromos", seed=0, time_limit=30.0)
+    assert caplog.text == ""

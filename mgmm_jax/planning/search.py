@@ -26,6 +26,7 @@ window at the stuck front, which from then on steers part of every batch (`_Resc
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from typing import Protocol
 
@@ -46,6 +47,7 @@ from mgmm_jax.world.reach import unreachable_goals
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid
 
+log = logging.getLogger(__name__)  # INFO: goals reached, rescues, the end (`plan -v`)
 _LOG_1E10 = float(np.log(1e10))
 _LOG2 = float(np.log(2.0))
 
@@ -323,6 +325,9 @@ class _State:
 
 def _result(s: _State, node: int = -1, reason: str = "") -> SearchResult:
     """The search's result at any exit (`seconds` excludes the tour table)."""
+    log.info("search %s after %d iterations, %d groups, %d tree nodes, %d rescues%s",
+             "solved" if node >= 0 else "stopped", s.it, len(s.groups), s.tree.size, s.rescues,
+             f" ({reason})" if reason else "")
     return SearchResult(node >= 0, s.tree, node, s.it, len(s.groups), reason=reason,
                         seconds=time.perf_counter() - s.t0 - s.tour_seconds,
                         extensions=s.extensions, table=s.groups, rescues=s.rescues,
@@ -394,6 +399,8 @@ def _maybe_rescue(s: _State, ids: np.ndarray) -> None:
     gained = int(np.bitwise_count(s.tree.reached[new_ids]).max(initial=0))
     if gained > s.best_goals:
         s.best_goals, s.last_gain_it, s.rescue = gained, s.it, None
+        log.info("iteration %d: a node reached %d of %d goals (tree: %d nodes)", s.it, gained,
+                 s.scene.n_goals, s.tree.size)
     elif s.it - s.last_gain_it >= s.cfg.rescue_after:
         t = time.perf_counter()
         try:
@@ -404,6 +411,9 @@ def _maybe_rescue(s: _State, ids: np.ndarray) -> None:
         if started is not None and started is not s.rescue:
             s.rescues += 1
             s.rescue_starts.append(s.it)
+            log.info("iteration %d: no new goal for %d iterations: rescue %d toward goal %d "
+                     "(lattice of %d states, %.2f s)", s.it, s.cfg.rescue_after, s.rescues,
+                     started.lattice.goal, len(started.lattice.cost), time.perf_counter() - t)
         s.rescue, s.last_gain_it = started, s.it
         s.rescue_seconds += time.perf_counter() - t
     elif s.rescue is not None:
