@@ -136,6 +136,12 @@ def main(argv=None) -> int:
             return 2
     # Compile before the clock starts: the limit is the planner's, not the compiler's.
     compile_s = warm_kernels(args.robot, (args.planner,), memory=memory).seconds
+    if memory is not None:
+        # The retrieval's shapes follow the scene's obstacle count (padded): compile them for
+        # this scene too. Nothing is kept: the timed run predicts again.
+        t = time.perf_counter()
+        memory.predict(load_scene(path))
+        compile_s += time.perf_counter() - t
     try:
         cold = None
         if args.warm:
