@@ -17,8 +17,14 @@ from memory_fixture import small_memory
 
 import mgmm_jax as mg
 from mgmm_jax.memory import bundle
-from mgmm_jax.memory.guide import (MapConfig, MemoryGuide, _resample_with_heading, motion_map,
-                                   resolve_memory, scene_cell)
+from mgmm_jax.memory.guide import (
+    MapConfig,
+    MemoryGuide,
+    _resample_with_heading,
+    motion_map,
+    resolve_memory,
+    scene_cell,
+)
 from mgmm_jax.planners import MgmmConfig
 from mgmm_jax.planning.solution import verify
 from mgmm_jax.world.families import make_family
@@ -40,7 +46,8 @@ def held_out():
     return [fam.sample(2, 100 + i) for i in range(3)]
 
 
-def _map(scene, memory, seed=0, cfg=MapConfig()):
+def _map(scene, memory, seed=0, cfg=None):
+    cfg = cfg or MapConfig()
     pred = memory.predict(scene)
     robot = mg.make_robot("car")
     return motion_map(scene, scene_sdf(scene), robot, pred, np.random.default_rng(seed), cfg), pred

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import time
 from pathlib import Path
 
@@ -121,7 +122,7 @@ class MotionMap:
     order: np.ndarray
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _points(cell: str) -> np.ndarray:
     return cell_points(cell)
 
@@ -323,6 +324,10 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
     table = np.zeros((n_pts, n_pts))
     table[:, 1:] = dist_map
     predicted = pred.distances[order[:, None], order[None, :]]
+    # A pair with no retrieved cluster has no prediction: as RoadmapGuide does where its
+    # roadmap is disconnected, twice the straight line plus 1 km stands in (finite, last).
+    line = np.linalg.norm(scene_points(scene)[:, None] - scene_points(scene)[None], axis=-1)
+    predicted = np.where(np.isfinite(predicted), predicted, 2.0 * line + 1e3)
     cut, stand_ins = [], []
     for i, j in need.tolist():
         if np.isfinite(table[i, j]):
@@ -330,7 +335,7 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
         if i < j or i == 0:  # each unordered pair once (the map is undirected)
             cut.append((i, j))
     if cut:
-        chains, weights, pts = [], [], []
+        chains, pts = [], []
         base = len(verts)
         for i, j in cut:
             cand = pred.paths(order[i], order[j])
@@ -354,7 +359,7 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
         ee, ww = [], []
         for i, j, ids in chains:
             seq = [int(pv[i]), *ids, int(pv[j])]
-            for a, b in zip(seq[:-1], seq[1:]):
+            for a, b in itertools.pairwise(seq):
                 ee.append((a, b))
                 ww.append(float(np.linalg.norm(allxy[a] - allxy[b])))
         check_deadline(deadline)
