@@ -26,6 +26,7 @@ from mgmm_jax.errors import MgmmError
 from mgmm_jax.world.scene import Scene, scene_from_json
 
 SHARD_FORMAT = "mgmm-experiences/1"
+POINT_TOL = 0.05  # m: a scene's start or goal centre matches a memory point within this
 GRID_OF_POINTS = {4: 2, 9: 3, 16: 4}
 _CELL = re.compile(r"^(random|curve|maze|storage)-(4|9|16)$")
 

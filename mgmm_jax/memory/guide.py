@@ -38,17 +38,20 @@ import functools
 import itertools
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mgmm_jax.errors import MgmmError
-from mgmm_jax.memory.dataset import cell_points
-from mgmm_jax.memory.retrieval import POINT_TOL, Memory, Prediction
+from mgmm_jax.memory.dataset import POINT_TOL, cell_points
 from mgmm_jax.planning.extend import check_deadline
 from mgmm_jax.planning.roadmap import Roadmap, RoadmapConfig, RoadmapGuide, connect_roadmap
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid
+
+if TYPE_CHECKING:
+    from mgmm_jax.memory.retrieval import Memory, Prediction
 
 CELLS = tuple(f"{f}-{p}" for f in ("random", "curve", "maze", "storage") for p in (4, 9, 16))
 
@@ -175,6 +178,8 @@ def resolve_memory(scene: Scene, memory=None) -> Memory:
             gives the `python -m mgmm_jax.train` command that makes it); the bundle is
             refused by `load_memory`; a given memory is of another cell (`Memory.match`).
     """
+    from mgmm_jax.memory.retrieval import Memory  # flax loads only when mgmm runs
+
     if memory is not None:
         if not isinstance(memory, Memory):
             from mgmm_jax.memory.bundle import resolve

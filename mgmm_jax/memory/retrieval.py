@@ -18,12 +18,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mgmm_jax.errors import MgmmError
-from mgmm_jax.memory.dataset import cell_pairs
+from mgmm_jax.memory.dataset import POINT_TOL, cell_pairs
 from mgmm_jax.memory.encoder import EncoderConfig, encode
 from mgmm_jax.memory.raster import RasterConfig, rasterize, scene_geometry
 from mgmm_jax.world.scene import Scene
-
-POINT_TOL = 0.05  # m: a scene's start or goal centre matches a memory point within this
 
 
 def pair_index(a: int, b: int, n_points: int) -> int:
