@@ -128,6 +128,20 @@ def _roadmap_guide(scene, sdf, robot, seed, cfg: RoadmapConfig, lookahead: float
     return rm, guide
 
 
+def _grouped(scene, sdf, robot, guide, start, seed, deadline, search: SearchConfig, stats,
+             debug) -> PlannerOutput:
+    """The one grouped search of DROMOS and MGMM (they differ only in their guide)."""
+    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, search, deadline=deadline)
+    stats.update(time_tours=res.tour_seconds, time_search=res.seconds,
+                 iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
+                 extensions=res.extensions, rescues=res.rescues, time_rescue=res.rescue_seconds)
+    debug = {"tree": res.tree, **debug}
+    if not res.solved:
+        return PlannerOutput(None, res.reason, stats, debug)
+    _, states, controls, dt = res.tree.path_to(res.node)
+    return PlannerOutput((states, controls, dt), "", stats, debug)
+
+
 def _dromos(scene, sdf, robot, start, seed, deadline, config: DromosConfig) -> PlannerOutput:
     stats: dict = {}
     try:
@@ -135,16 +149,8 @@ def _dromos(scene, sdf, robot, start, seed, deadline, config: DromosConfig) -> P
                                    deadline, stats)
     except DeadlinePassed:
         return PlannerOutput(None, "time_limit", stats)
-    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, config.search,
-                         deadline=deadline)
-    stats.update(time_tours=res.tour_seconds, time_search=res.seconds,
-                 iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
-                 extensions=res.extensions, rescues=res.rescues, time_rescue=res.rescue_seconds)
-    debug = {"tree": res.tree, "roadmap": rm}
-    if not res.solved:
-        return PlannerOutput(None, res.reason, stats, debug)
-    _, states, controls, dt = res.tree.path_to(res.node)
-    return PlannerOutput((states, controls, dt), "", stats, debug)
+    return _grouped(scene, sdf, robot, guide, start, seed, deadline, config.search, stats,
+                    {"roadmap": rm})
 
 
 def _sequential_rrt(scene, sdf, robot, start, seed, deadline,
@@ -183,16 +189,8 @@ def _mgmm(scene, sdf, robot, start, seed, deadline, config: MgmmConfig) -> Plann
         check_deadline(deadline)
     except DeadlinePassed:
         return PlannerOutput(None, "time_limit", stats)
-    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, config.search,
-                         deadline=deadline)
-    stats.update(time_tours=res.tour_seconds, time_search=res.seconds,
-                 iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
-                 extensions=res.extensions, rescues=res.rescues, time_rescue=res.rescue_seconds)
-    debug = {"tree": res.tree, "roadmap": mmap.roadmap, "motion_map": mmap}
-    if not res.solved:
-        return PlannerOutput(None, res.reason, stats, debug)
-    _, states, controls, dt = res.tree.path_to(res.node)
-    return PlannerOutput((states, controls, dt), "", stats, debug)
+    return _grouped(scene, sdf, robot, guide, start, seed, deadline, config.search, stats,
+                    {"roadmap": mmap.roadmap, "motion_map": mmap})
 
 
 @dataclasses.dataclass(frozen=True)
