@@ -62,7 +62,6 @@ _LAZY = {
     "build_sdf": "mgmm_jax.world.sdf:build_sdf",
     "is_valid": "mgmm_jax.world.sdf:is_valid",
     "warm_kernels": "mgmm_jax.warmup:warm_kernels",
-    # Lands with the motion memory; until then reading it raises AttributeError.
     "load_memory": "mgmm_jax.memory.bundle:load_memory",
 }
 
@@ -112,23 +111,13 @@ __all__ = [
     "warm_kernels",
 ]
 
-# `from mgmm_jax import *` must not fail on a part that has not landed yet.
-if importlib.util.find_spec("mgmm_jax.memory.bundle") is None:
-    __all__.remove("load_memory")
 
 def __getattr__(name: str):
     target = _LAZY.get(name)
     if target is None:
         raise AttributeError(f"module 'mgmm_jax' has no attribute {name!r}")
     module, attr = target.split(":")
-    try:
-        value = getattr(importlib.import_module(module), attr)
-    except ModuleNotFoundError as exc:
-        # Only a missing module of the table itself becomes AttributeError (a not-yet-landed
-        # part); a missing third-party dependency stays an ImportError with its own name.
-        if exc.name is None or not module.startswith(exc.name):
-            raise
-        raise AttributeError(f"mgmm_jax.{name}: {module} is not available ({exc})") from None
+    value = getattr(importlib.import_module(module), attr)
     globals()[name] = value  # later reads skip this function
     return value
 
