@@ -4,7 +4,11 @@
         --out sol.json --png sol.png
 
 With no SCENE it plans the packaged example `maze-9-001` (a published instance). Prints one
-summary line. A bad scene or an invalid start gives exit code 2 and one clear line.
+summary line; an unsolved run's line names the goals not reached, and --out / --png keep
+the verified trajectory to the last goal it reached. Bad input gives exit code 2 and one
+`error:` line before any kernel compiles: a scene that does not load, a --seed or
+--time-limit out of range, an unknown --example, a start invalid for the robot (which body
+and why), a goal the robot cannot reach (which goal, where).
 
 Before the clock starts, every kernel the plan uses is compiled (`mgmm_jax.warmup`; read
 from JAX's persistent cache when an earlier run filled it): the time limit covers reading the
@@ -90,8 +94,14 @@ def main(argv=None) -> int:
     if not args.all_cores:
         pin_to_one_core()  # before anything imports jax
     from mgmm_jax.errors import MgmmError
-    from mgmm_jax.planners import planner_config
+    from mgmm_jax.planners import _check_run_arguments, planner_config
     from mgmm_jax.settings import apply_settings, list_settings
+
+    try:
+        _check_run_arguments(args.seed, args.time_limit)
+    except MgmmError as exc:
+        print(f"error: --{str(exc).replace('_', '-', 1)}", file=sys.stderr)
+        return 2
 
     try:
         config = apply_settings(planner_config(args.planner), args.set)
@@ -119,6 +129,13 @@ def main(argv=None) -> int:
         return 2
     path = Path(args.scene) if args.scene else EXAMPLES / f"{args.example or 'maze-9-001'}.json"
     from mgmm_jax.warmup import warm_kernels
+
+    # The refusals `plan` would make, before seconds of compiling (exact geometry, no kernel).
+    try:
+        _preflight(load_scene(path), args.robot)
+    except MgmmError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
     memory = None
     if args.memory and args.planner != "mgmm":
@@ -162,9 +179,12 @@ def main(argv=None) -> int:
         from mgmm_jax.viz import render, tour_paths
 
         rm = debug.get("roadmap")
+        # An unsolved run draws what it reached: its partial trajectory and that goal order.
+        shown = sol if sol.solved else sol.partial
         render(args.png, scene, robot=make_robot(args.robot), tree=debug.get("tree"),
-               roadmap=rm, trajectory=sol if len(sol.states) else None,
-               tour=tour_paths(rm, sol.goal_order, scene), layers=args.layers,
+               roadmap=rm, trajectory=shown,
+               tour=tour_paths(rm, shown.goal_order if shown is not None else [], scene),
+               layers=args.layers,
                title=f"{scene.name}: {args.planner}, {args.robot}, "
                      f"{'solved' if sol.solved else sol.reason}")
     st = sol.stats
@@ -178,9 +198,24 @@ def main(argv=None) -> int:
               f"{sol.length:.1f} m, {len(sol.dt)} steps, {sol.runtime_s:.3f} s{warm} [{stages}]"
               f"{' -> ' + args.out if args.out else ''}{' ' + args.png if args.png else ''}")
         return 0
+    part = sol.partial
+    kept = (f"; partial trajectory {len(part.dt)} steps, {part.length:.1f} m to goal "
+            f"{part.goal_order[-1]}" if part is not None else "")
     print(f"{scene.name} {args.planner} {args.robot} seed={args.seed}: not solved "
-          f"({sol.reason}) after {sol.runtime_s:.2f} s{warm} [{stages}]")
+          f"({sol.reason}) after {sol.runtime_s:.2f} s{warm} [{stages}]{kept}"
+          f"{' -> ' + args.out if args.out else ''}{' ' + args.png if args.png else ''}")
     return 1
+
+
+def _preflight(scene, robot_name: str) -> None:
+    """`plan`'s start and reachability refusals (world/reach.py), raised as they would be."""
+    from mgmm_jax.robots import make_robot
+    from mgmm_jax.world.reach import check_goals, check_start
+    from mgmm_jax.world.sdf import scene_sdf
+
+    robot = make_robot(robot_name)
+    check_start(scene, robot, robot.start_state(scene.start))
+    check_goals(scene, scene_sdf(scene), robot)
 
 
 if __name__ == "__main__":

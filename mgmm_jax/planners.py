@@ -13,14 +13,17 @@
 A planner function takes (scene, sdf, robot, start, seed, deadline, config) and returns a
 `PlannerOutput`. Every solved result has passed `verify` (exact geometry) before `plan`
 returns it; a failure returns `solved=False` with `stats["reason"]` and does not raise. The
-refusals that raise are a start state invalid for the chosen robot (`PlanningError`) and a
-config of the wrong type (`MgmmError`).
+refusals that raise are a start state invalid for the chosen robot and a goal its footprint
+cannot reach (`PlanningError`, checked before any roadmap or search, `world/reach.py`) and a
+config of the wrong type (`MgmmError`). An unsolved result keeps what it reached
+(`Solution.partial`, `stats["goals_reached"]`).
 
 Stage times in `Solution.stats` (seconds; the same meaning for every planner, a key is
 absent when its stage did not run):
 
     time_load     reading the scene file (0 when a Scene was given)
     time_sdf      the signed-distance grid
+    time_reach    the start and reachability checks (world/reach.py; ~10 ms)
     time_roadmap  roadmap sampling, edge checks and Dijkstra from every goal
     time_memory_load  mgmm: resolving the memory (reading its bundle the first time a
                   process uses it; ~0 after, and 0 for a Memory given)
@@ -58,12 +61,19 @@ from mgmm_jax.planning.extend import DeadlinePassed, check_deadline, stream_rng
 from mgmm_jax.planning.roadmap import RoadmapConfig, RoadmapGuide, build_roadmap
 from mgmm_jax.planning.rrt import RRTConfig, sequential_rrt
 from mgmm_jax.planning.search import SearchConfig, grouped_search
-from mgmm_jax.planning.solution import Solution, goal_hits, path_length, verify
+from mgmm_jax.planning.solution import (
+    Solution,
+    goal_hits,
+    partial_from_tree,
+    path_length,
+    unsolved_reason,
+    verify,
+)
 from mgmm_jax.planning.steer import MAX_GOALS
-from mgmm_jax.robots.models import Robot, make_robot
-from mgmm_jax.world.exact import is_valid_exact
+from mgmm_jax.robots.models import Robot, make_robot, robot_params
+from mgmm_jax.world.reach import check_goals, check_start
 from mgmm_jax.world.scene import Scene, load_scene
-from mgmm_jax.world.sdf import certified_valid, scene_sdf
+from mgmm_jax.world.sdf import scene_sdf
 
 
 @dataclasses.dataclass(frozen=True)
@@ -299,13 +309,18 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
 
     Returns:
         Solution (and the debug dict when asked). `stats` holds the stage times and counters
-        listed in the module doc, and `reason` when unsolved; an unsolved run whose
-        planner grew a tree also reports `goals_reached` (the goals its deepest node reached,
-        in order) and `goals_missing` (the others).
+        listed in the module doc and `robot_params` (the robot's parameters, so a custom
+        robot is recorded as such). An unsolved run has `reason`, one line naming the goals
+        not reached ("time_limit: goals 2, 5 not reached (reached 0, 3, 1)"; `reason_code`
+        is "time_limit"), `stats["goals_reached"]` (in order) and `goals_missing`, and, when
+        its planner reached a goal, `partial`: the verified trajectory to the last goal
+        reached (OMPL's approximate solution; docs/formats.md).
 
     Raises:
         SceneError: the scene file is invalid. PlanningError: the start state is invalid
-        for the robot. MgmmError: unknown robot or planner name, a config of the wrong type,
+        for the robot (the message names the body and why), a goal the robot's footprint
+        cannot reach (named with its position; checked before any roadmap or search,
+        `world/reach.py`). MgmmError: unknown robot or planner name, a config of the wrong type,
         a seed that is not an integer >= 0, a time limit that is not finite and > 0; mgmm: a
         scene that matches no cell, a cell with no shipped memory (the message gives the
         `python -m mgmm_jax.train` command), a memory refused or of another cell, a memory
@@ -324,7 +339,10 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
     if not isinstance(scene, Scene):
         scene = load_scene(scene)
     stats["time_load"] = time.perf_counter() - t0
-    robot = make_robot(robot) if isinstance(robot, str) else robot
+    # A custom robot's leaves as make_robot's (float64 numpy): `make_robot("car").replace(
+    # v_max=1.5)` holds a Python float, whose weak type would recompile every kernel (~6 s).
+    robot = make_robot(robot) if isinstance(robot, str) else robot.to_numpy()
+    stats["robot_params"] = robot_params(robot)
     if scene.n_goals > MAX_GOALS:
         raise PlanningError(f"scene {scene.name!r} has {scene.n_goals} goals; the planners "
                             f"handle at most {MAX_GOALS}")
@@ -332,11 +350,22 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
 
     def unsolved(reason: str, debug=None):
         tree = (debug or {}).get("tree")
+        partial = None
         if tree is not None:
             stats["goals_reached"] = goals_reached(tree)
-            stats["goals_missing"] = sorted(set(range(scene.n_goals)) - set(stats["goals_reached"]))
+            # What it did reach, verified in the time kept back for verification.
+            partial, why = partial_from_tree(scene, robot, tree, start, deadline)
+            if partial is not None:
+                stats["goals_reached"] = list(partial.goal_order)
+            elif why != "no goal reached":
+                stats["partial_rejected"] = why
+        else:
+            stats["goals_reached"] = [int(g) for g in np.flatnonzero(goal_hits(scene, start[None])[0])]
+        stats["goals_missing"] = sorted(set(range(scene.n_goals)) - set(stats["goals_reached"]))
+        if ":" not in reason:  # a reason with its own details (verify_failed) stays as it is
+            reason = unsolved_reason(reason, scene.n_goals, stats["goals_reached"])
         sol = Solution.unsolved(scene.name, planner, robot.name, reason,
-                                time.perf_counter() - t0, robot.dx, **stats)
+                                time.perf_counter() - t0, robot.dx, partial=partial, **stats)
         return (sol, debug or {}) if return_debug else sol
 
     if time.perf_counter() >= deadline:
@@ -345,11 +374,12 @@ def plan(scene: Scene | str | Path, robot: str | Robot = "car", planner: str = "
     sdf = scene_sdf(scene)
     stats["time_sdf"] = time.perf_counter() - t
     # The grid's certificate settles a start clear of the obstacles; pymunk decides the rest
-    # (building its world costs ~25 ms, which the usual run then does not pay).
-    if not (certified_valid(sdf, robot, start[None])[0] or is_valid_exact(scene, robot, start[None])[0]):
-        raise PlanningError(
-            f"scene {scene.name!r}: the start state {np.round(start, 3).tolist()} is invalid for "
-            f"the {robot.name} (a body touches an obstacle or leaves the bounds)")
+    # (building its world costs ~25 ms, which the usual run then does not pay). A goal the
+    # footprint cannot reach is refused here, not after seconds of search.
+    t = time.perf_counter()
+    check_start(scene, robot, start, sdf)
+    check_goals(scene, sdf, robot)
+    stats["time_reach"] = time.perf_counter() - t
     if time.perf_counter() >= deadline:
         return unsolved("time_limit")
     # The search's own deadline keeps back a little for the verification of its result.

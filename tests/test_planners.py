@@ -169,19 +169,16 @@ def test_invalid_start_is_refused():
         mg.plan(scene, "car")
 
 
-def test_unsolvable_returns_reason():
+def test_unsolvable_is_refused_before_the_search():
     scene = scene_from_json({
         "format": "mgmm-scene/1", "bounds": [0, 0, 20, 20],
         "obstacles": [{"polygon": [[10, 0], [11, 0], [11, 20], [10, 20]]}],
         "goals": [{"center": [15, 10], "half_extent": [1, 1]}],
         "start": {"state": [5.0, 10.0, 0, 0, 0]}})
-    # a far limit: a first run in this grid shape may compile for seconds, and the
-    # reachability check runs after UNREACHABLE_CHECK_S of search whatever the limit
-    sol = mg.plan(scene, "car", "dromos", time_limit=120.0)
-    # the wall cuts the world in two: the search times out or proves the goal unreachable
-    assert not sol.solved and sol.reason in ("time_limit", "unreachable_goal [0]")
-    assert len(sol.states) == 0 and "iterations" in sol.stats
-    assert sol.stats["goals_reached"] == [] and sol.stats["goals_missing"] == [0]
+    # the wall cuts the world in two: plan proves the goal unreachable before any search
+    # (unsolved runs and their reasons: tests/test_failures.py)
+    with pytest.raises(mg.PlanningError, match=r"goal 0 at \(15.00, 10.00\) cannot be reached"):
+        mg.plan(scene, "car", "dromos", time_limit=120.0)
 
 
 def test_goals_reached_follow_the_deepest_path():
@@ -207,7 +204,7 @@ def test_goals_reached_follow_the_deepest_path():
 def test_run_arguments_are_checked(kwargs, match):
     with pytest.raises(mg.MgmmError, match=match):
         mg.plan(SMALL, "car", "dromos", **kwargs)
-    assert mg.plan(SMALL, "car", "dromos", seed=np.int64(0), time_limit=1e-3).reason == "time_limit"
+    assert mg.plan(SMALL, "car", "dromos", seed=np.int64(0), time_limit=1e-3).reason_code == "time_limit"
 
 
 def test_cli_plans_and_writes(tmp_path):
@@ -260,11 +257,9 @@ def test_provably_unreachable_goal_stops_early():
     robot = mg.make_robot("car")
     assert unreachable_goals(scene, scene_sdf(scene), robot) == [1]
     for planner in CLASSICAL_PLANNERS:
-        # a far limit (a first run in a new grid shape may compile for seconds): the check
-        # runs after UNREACHABLE_CHECK_S of search whatever the limit
-        sol = mg.plan(scene, robot, planner, time_limit=120.0)
-        # only the reachability check gives this reason: the search stopped early
-        assert not sol.solved and sol.reason == "unreachable_goal [1]"
+        # plan checks before its roadmap and search, and refuses the scene
+        with pytest.raises(mg.PlanningError, match=r"goal 1 at \(22.00, 22.00\) cannot be reached"):
+            mg.plan(scene, robot, planner, time_limit=120.0)
     # an open scene has no unreachable goal
     assert unreachable_goals(mg.load_scene(SMALL), scene_sdf(mg.load_scene(SMALL)), robot) == []
 

@@ -43,9 +43,9 @@ def test_runs_end_within_their_limit(path, robot, planner, warm):
         wall = time.perf_counter() - t
         assert wall <= limit + BOUND_S, (limit, wall, sol.stats)
         assert sol.runtime_s <= wall
-        assert sol.solved or sol.reason == "time_limit", sol.reason
+        assert sol.solved or sol.reason_code == "time_limit", sol.reason
         if limit <= 0.001:
-            assert not sol.solved and sol.reason == "time_limit"
+            assert not sol.solved and sol.reason_code == "time_limit"
         if not sol.solved:
             assert len(sol.states) == 0 and sol.stats["time_limit"] == limit
 
@@ -60,7 +60,7 @@ def test_runs_of_a_loaded_scene_end_within_their_limit(robot, planner, warm, maz
         sol = mg.plan(maze_scene, robot, planner, seed=1, time_limit=limit)
         wall = time.perf_counter() - t
         assert wall <= limit + BOUND_S / 2, (limit, wall, sol.stats)
-        assert sol.solved or sol.reason == "time_limit", sol.reason
+        assert sol.solved or sol.reason_code == "time_limit", sol.reason
 
 
 def test_roadmap_and_guide_stop_at_their_deadline(maze_scene):
@@ -94,5 +94,5 @@ def test_a_solution_whose_verification_ran_out_is_unsolved(maze_scene, monkeypat
 
     monkeypatch.setattr(planners, "verify", verify_out_of_time)
     sol = mg.plan(maze_scene, "car", "dromos", seed=0, time_limit=60.0)
-    assert not sol.solved and sol.reason == "time_limit"
+    assert not sol.solved and sol.reason_code == "time_limit"
     assert "time_verify" in sol.stats and np.isfinite(sol.stats["time_search"])

@@ -104,7 +104,7 @@ def run_task(job: Job) -> dict:
     _PLANNED.add(combo)
     row.update(solved=int(sol.solved), runtime_s=fmt(sol.runtime_s + t_load),
                length=fmt(float(sol.length)) if sol.solved else "",
-               reason="" if sol.solved else (sol.reason or "unsolved"))
+               reason="" if sol.solved else (sol.reason_code or "unsolved"))
     for c in STAT_COLUMNS:
         if c in sol.stats:
             row[c] = fmt(sol.stats[c])

@@ -9,6 +9,12 @@ is reached at its `goal_reached_at` index; and the length is the sum of the posi
 Validity of the ~20 T sub-states is decided exactly (pymunk polygons). To keep that fast,
 states that the SDF grid *certifies* free (a proven lower bound on the obstacle distance,
 see `world/sdf.py`) skip the pymunk query; `exact_only=True` sends every state to pymunk.
+
+An unsolved run keeps what it did reach (OMPL's approximate solution): `Solution.partial`,
+a `PartialTrajectory` to the last goal reached, verified by the same checks except that
+it need not reach every goal (`verify_partial`). The file format has no place for it
+beside the empty arrays of an unsolved run, so `save` writes it inside the free `stats`, as
+`stats.partial` (docs/formats.md). `stats.robot_params` records the robot's parameters.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ import numpy as np
 
 from mgmm_jax.atomic import write_text_atomic
 from mgmm_jax.errors import SolutionError
-from mgmm_jax.robots.models import Robot, make_robot, rk4
+from mgmm_jax.robots.models import Robot, make_robot, rk4, robot_from_params
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import certify, scene_sdf
@@ -34,6 +40,53 @@ STATE_TOL = 1e-2  # per coordinate, integration vs recorded state
 START_TOL = 1e-3
 BOUND_TOL = 1e-6
 VERIFY_CHUNK = 1024  # exact checks between two looks at verify's deadline
+
+
+@dataclasses.dataclass
+class PartialTrajectory:
+    """The verified trajectory of an unsolved run to the last goal it reached.
+
+    Attributes:
+        states: f64[T+1, dx], states[0] the scene's start; the last state reaches the last
+            goal of goal_order.
+        controls: f64[T, 2].
+        dt: f64[T].
+        goal_order: the goals reached, in the order reached (never every goal).
+        goal_reached_at: state index where each goal of goal_order is first reached.
+        length: sum of the position steps (m).
+    """
+
+    states: np.ndarray
+    controls: np.ndarray
+    dt: np.ndarray
+    goal_order: list
+    goal_reached_at: list
+    length: float
+
+    def to_json(self) -> dict:
+        return {"states": np.asarray(self.states, dtype=np.float64).tolist(),
+                "controls": np.asarray(self.controls, dtype=np.float64).tolist(),
+                "dt": np.asarray(self.dt, dtype=np.float64).tolist(),
+                "goal_order": [int(g) for g in self.goal_order],
+                "goal_reached_at": [int(k) for k in self.goal_reached_at],
+                "length": float(self.length)}
+
+    @classmethod
+    def from_json(cls, data, where: str = "stats.partial") -> PartialTrajectory:
+        """Raises SolutionError naming `where` and the field."""
+        if not isinstance(data, dict):
+            raise SolutionError(f"{where}: expected an object, got {type(data).__name__}")
+        for f in ("states", "controls", "dt", "goal_order", "goal_reached_at", "length"):
+            if f not in data:
+                raise SolutionError(f"{where}: {f}: missing field")
+        try:
+            return cls(np.asarray(data["states"], dtype=np.float64),
+                       np.asarray(data["controls"], dtype=np.float64).reshape(-1, 2),
+                       np.asarray(data["dt"], dtype=np.float64).reshape(-1),
+                       [int(g) for g in data["goal_order"]],
+                       [int(k) for k in data["goal_reached_at"]], float(data["length"]))
+        except (TypeError, ValueError) as exc:
+            raise SolutionError(f"{where}: not numeric: {exc}") from None
 
 
 @dataclasses.dataclass
@@ -51,7 +104,10 @@ class Solution:
         goal_reached_at: state index where each goal of goal_order is first reached.
         length: sum of the position steps (m).
         runtime_s: wall time from reading the scene to the verified solution.
-        stats: free-form (stage times, iterations, tree size, reason when unsolved, ...).
+        stats: free-form (stage times, iterations, tree size, reason when unsolved,
+            goals_reached / goals_missing, robot_params, ...).
+        partial: unsolved runs: the verified trajectory to the last goal reached (None when
+            solved, when no goal was reached, or when there was no time left to verify it).
     """
 
     scene: str
@@ -66,16 +122,25 @@ class Solution:
     length: float
     runtime_s: float
     stats: dict = dataclasses.field(default_factory=dict)
+    partial: PartialTrajectory | None = None
 
     @classmethod
     def unsolved(cls, scene: str, planner: str, robot: str, reason: str, runtime_s: float,
-                 dx: int = 5, **stats) -> Solution:
+                 dx: int = 5, partial: PartialTrajectory | None = None, **stats) -> Solution:
         return cls(scene, planner, robot, False, np.zeros((0, dx)), np.zeros((0, 2)),
-                   np.zeros(0), [], [], 0.0, runtime_s, {"reason": reason, **stats})
+                   np.zeros(0), [], [], 0.0, runtime_s, {"reason": reason, **stats}, partial)
 
     @property
     def reason(self) -> str | None:
+        """Why the run is unsolved, one line: a code, then ": " and the details when there
+        are any, e.g. "time_limit: goals 2, 5 not reached (reached 0, 3, 1)"."""
         return self.stats.get("reason")
+
+    @property
+    def reason_code(self) -> str | None:
+        """The reason's code alone ("time_limit", "verify_failed", ...), None when solved."""
+        r = self.stats.get("reason")
+        return r.split(":", 1)[0] if r else r
 
     def to_json(self) -> dict:
         return {
@@ -91,7 +156,8 @@ class Solution:
             "goal_reached_at": [int(k) for k in self.goal_reached_at],
             "length": float(self.length),
             "runtime_s": float(self.runtime_s),
-            "stats": _jsonable(self.stats),
+            "stats": {**_jsonable(self.stats),
+                      **({"partial": self.partial.to_json()} if self.partial is not None else {})},
         }
 
     def save(self, path) -> None:
@@ -134,13 +200,36 @@ def load_solution(path) -> Solution:
         dt = np.asarray(data["dt"], dtype=np.float64).reshape(-1)
     except (TypeError, ValueError) as exc:
         raise SolutionError(f"{path}: states/controls/dt: not numeric arrays: {exc}") from None
+    stats = dict(data.get("stats") or {})
+    partial = stats.pop("partial", None)
+    if partial is not None:
+        partial = PartialTrajectory.from_json(partial, f"{path}: stats.partial")
     return Solution(
         scene=str(data["scene"]), planner=str(data["planner"]), robot=str(data["robot"]),
         solved=bool(data["solved"]), states=states, controls=controls, dt=dt,
         goal_order=list(data["goal_order"]), goal_reached_at=list(data["goal_reached_at"]),
         length=float(data["length"]), runtime_s=float(data["runtime_s"]),
-        stats=dict(data.get("stats") or {}),
+        stats=stats, partial=partial,
     )
+
+
+def solution_robot(solution: Solution) -> Robot:
+    """The robot a solution was planned for: `stats.robot_params` when recorded (a custom
+    robot such as `make_robot("car").replace(v_max=1.5)`), else the model named `robot`.
+
+    Raises:
+        RobotError: an unknown robot name, or robot_params that name another robot or hold
+            a bad value (naming the field).
+    """
+    params = solution.stats.get("robot_params")
+    if params is None:
+        return make_robot(solution.robot)
+    from mgmm_jax.errors import RobotError
+
+    if isinstance(params, dict) and params.get("name") != solution.robot:
+        raise RobotError(f"stats.robot_params: name {params.get('name')!r} is not the "
+                         f"solution's robot {solution.robot!r}")
+    return robot_from_params(params, "stats.robot_params")
 
 
 def path_length(states) -> float:
@@ -160,6 +249,65 @@ def goal_mask(scene: Scene, state) -> int:
     """Bitmask of the goals whose square contains the state's reference point."""
     return int(goal_hits(scene, np.asarray(state, dtype=np.float64)[None])[0] @
                (1 << np.arange(scene.n_goals, dtype=np.int64)))
+
+
+def unsolved_reason(code: str, n_goals: int, reached) -> str:
+    """The one-line reason of an unsolved run: `code`, then the goals not reached and those
+    reached in order, e.g. "time_limit: goals 2, 5 not reached (reached 0, 3, 1)"."""
+    reached = [int(g) for g in reached]
+    missing = [g for g in range(n_goals) if g not in set(reached)]
+    if not missing:
+        return code
+    return (f"{code}: goal{'s' if len(missing) > 1 else ''} "
+            f"{', '.join(map(str, missing))} not reached "
+            f"(reached {', '.join(map(str, reached)) if reached else 'none'})")
+
+
+def partial_from_path(scene: Scene, robot: Robot, states, controls, dt,
+                      deadline: float | None = None) -> tuple[PartialTrajectory | None, str]:
+    """The prefix of a path up to the state where its last goal is first reached, verified
+    (`verify_partial`).
+
+    Args:
+        states: f[T+1, dx] a path from the scene's start (states[0] equal to it within
+            START_TOL; pass it exact, the float32 tree rounds it); controls f[T, 2]; dt f[T].
+        deadline: a `time.perf_counter()` time the verification must end by.
+
+    Returns:
+        (the partial trajectory, "") or (None, why: "no goal reached", "time_limit" or the
+        verification's failure).
+    """
+    states = np.asarray(states, dtype=np.float64)
+    controls = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
+    dt = np.asarray(dt, dtype=np.float64).reshape(-1)
+    hits = goal_hits(scene, states)
+    got = np.flatnonzero(hits.any(axis=0))
+    if not len(got):
+        return None, "no goal reached"
+    first = hits.argmax(axis=0)
+    order = sorted((int(g) for g in got), key=lambda g: (int(first[g]), g))
+    end = int(first[got].max())
+    part = PartialTrajectory(states[:end + 1], controls[:end], dt[:end], order,
+                             [int(first[g]) for g in order], path_length(states[:end + 1]))
+    check = verify_partial(scene, part, robot, deadline=deadline)
+    return (part, "") if check.ok else (None, check.reason)
+
+
+def partial_from_tree(scene: Scene, robot: Robot, tree, start,
+                      deadline: float | None = None) -> tuple[PartialTrajectory | None, str]:
+    """`partial_from_path` along the path to the tree's deepest node: the first node (in
+    the order the tree grew) of those that reached the most goals, the node that
+    `planners.goals_reached` reads.
+
+    Args:
+        tree: a `planning.tree.MotionTree`.
+        start: f64[dx] the exact start state (the tree's root is its float32 rounding).
+    """
+    node = int(np.argmax(np.bitwise_count(tree.reached[: tree.size])))
+    _, states, controls, dt = tree.path_to(node)
+    states = np.asarray(states, dtype=np.float64)
+    states[0] = start
+    return partial_from_path(scene, robot, states, controls, dt, deadline)
 
 
 @dataclasses.dataclass
@@ -193,21 +341,40 @@ def verify(scene: Scene, solution: Solution, robot: Robot | None = None,
            exact_only: bool = False, deadline: float | None = None) -> VerifyResult:
     """Check a solved solution against `scene` as docs/formats.md says (see the module doc).
 
+    Args:
+        robot: the model to check against; None: `solution_robot(solution)` (the recorded
+            `stats.robot_params`, else the model named by `solution.robot`).
+
     With `deadline` (a `time.perf_counter()` time), a check that runs out of time returns a
     not-ok result with reason "time_limit" (it looks between stages and between chunks of
     VERIFY_CHUNK exact checks): the solution is then not known to be valid.
     """
+    if not solution.solved:
+        return VerifyResult(False, "solution is not solved")
+    robot = robot or solution_robot(solution)
+    return _verify_trajectory(scene, robot, solution, exact_only, deadline, complete=True)
+
+
+def verify_partial(scene: Scene, partial: PartialTrajectory, robot: Robot,
+                   exact_only: bool = False, deadline: float | None = None) -> VerifyResult:
+    """`verify`'s checks on an unsolved run's `PartialTrajectory`: the same start, bounds,
+    integration, validity and goal checks, except that `goal_order` holds distinct goals
+    (not necessarily all of them)."""
+    return _verify_trajectory(scene, robot, partial, exact_only, deadline, complete=False)
+
+
+def _verify_trajectory(scene: Scene, robot: Robot, traj, exact_only: bool,
+                       deadline: float | None, complete: bool) -> VerifyResult:
+    """The checks of `verify` on anything with states, controls, dt, goal_order,
+    goal_reached_at and length; `complete`: every goal must be in goal_order."""
     t0 = time.perf_counter()
 
     def fail(msg, n=0):
         return VerifyResult(False, msg, n, time.perf_counter() - t0)
 
-    if not solution.solved:
-        return fail("solution is not solved")
-    robot = robot or make_robot(solution.robot)
-    st = np.asarray(solution.states, dtype=np.float64)
-    u = np.asarray(solution.controls, dtype=np.float64).reshape(-1, 2)
-    dt = np.asarray(solution.dt, dtype=np.float64).reshape(-1)
+    st = np.asarray(traj.states, dtype=np.float64)
+    u = np.asarray(traj.controls, dtype=np.float64).reshape(-1, 2)
+    dt = np.asarray(traj.dt, dtype=np.float64).reshape(-1)
     if st.ndim != 2 or st.shape[1] != robot.dx:
         return fail(f"states: shape {st.shape}, the {robot.name} needs [T+1, {robot.dx}]")
     if len(st) != len(u) + 1 or len(dt) != len(u):
@@ -262,17 +429,19 @@ def verify(scene: Scene, solution: Solution, robot: Robot | None = None,
             where = "states[0]" if k == 0 else f"step {step}, sub-step {j + 1}/{SUBSTEPS}"
             return fail(f"invalid state at {where}", len(todo))
     g = scene.n_goals
-    order = [int(x) for x in solution.goal_order]
-    if sorted(order) != list(range(g)):
+    order = [int(x) for x in traj.goal_order]
+    if complete and sorted(order) != list(range(g)):
         return fail(f"goal_order {order} is not a permutation of the {g} goals", len(todo))
-    at = [int(x) for x in solution.goal_reached_at]
-    if len(at) != g:
-        return fail(f"goal_reached_at has {len(at)} entries for {g} goals", len(todo))
+    if not complete and (len(set(order)) != len(order) or not all(0 <= x < g for x in order)):
+        return fail(f"goal_order {order} is not a list of distinct goals of the {g}", len(todo))
+    at = [int(x) for x in traj.goal_reached_at]
+    if len(at) != len(order):
+        return fail(f"goal_reached_at has {len(at)} entries for {len(order)} goals", len(todo))
     hits = goal_hits(scene, st)
     for goal, k in zip(order, at):
         if not (0 <= k < len(st)) or not hits[k, goal]:
             return fail(f"goal {goal} is not reached at state {k}", len(todo))
     length = path_length(st)
-    if abs(length - solution.length) > 1e-6 * max(1.0, length) + 1e-3:
-        return fail(f"length {solution.length} differs from the path's {length:.6f}", len(todo))
+    if abs(length - traj.length) > 1e-6 * max(1.0, length) + 1e-3:
+        return fail(f"length {traj.length} differs from the path's {length:.6f}", len(todo))
     return VerifyResult(True, "", len(todo), time.perf_counter() - t0)

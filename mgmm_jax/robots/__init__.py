@@ -1,6 +1,7 @@
 """Robot models: parameters, pure dynamics and footprints (no host code)."""
 
 from mgmm_jax.robots.models import (
+    PARAM_FIELDS,
     ROBOT_NAMES,
     Robot,
     body_corners,
@@ -9,10 +10,15 @@ from mgmm_jax.robots.models import (
     derivative,
     make_robot,
     rk4,
+    robot_from_params,
+    robot_params,
+    same_model,
     simulate,
+    with_params,
 )
 
 __all__ = [
+    "PARAM_FIELDS",
     "ROBOT_NAMES",
     "Robot",
     "body_corners",
@@ -21,5 +27,9 @@ __all__ = [
     "derivative",
     "make_robot",
     "rk4",
+    "robot_from_params",
+    "robot_params",
+    "same_model",
     "simulate",
+    "with_params",
 ]

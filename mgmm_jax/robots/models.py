@@ -171,6 +171,89 @@ def make_robot(name: str) -> Robot:
         raise RobotError(f"unknown robot {name!r}; known robots: {', '.join(ROBOT_NAMES)}") from None
 
 
+# The scalar parameters a solution records (`robot_params`); with `name`, `n_trailers` and
+# `rect` they fix the model (the footprint circles follow from the rectangle).
+PARAM_FIELDS = ("wheelbase", "link", "v_max", "psi_max", "a_max", "omega_max")
+_COVERS = {"car": CAR_COVER, "snake": SNAKE_COVER}
+
+
+def robot_params(robot: Robot) -> dict:
+    """The model's parameters as plain JSON values (the solution's `stats.robot_params`):
+    name, n_trailers, the PARAM_FIELDS as floats and rect as 4 floats."""
+    out = {"name": robot.name, "n_trailers": int(robot.n_trailers)}
+    out.update({f: float(np.asarray(getattr(robot, f))) for f in PARAM_FIELDS})
+    out["rect"] = [float(x) for x in np.asarray(robot.rect, dtype=np.float64).reshape(-1)]
+    return out
+
+
+def robot_from_params(params: dict, where: str = "robot_params") -> Robot:
+    """The robot that `robot_params` describes: the named model with these parameters, its
+    footprint circles rebuilt when the rectangle differs (they must cover it: the SDF
+    certificate relies on that). Keys that are absent keep the named model's value.
+
+    Raises:
+        RobotError: naming `where` and the field: not a dict, an unknown name, another
+            trailer count than the name's model, a parameter that is not a finite number
+            > 0, a rect that is not 4 finite numbers with xmin < xmax and ymin < ymax.
+    """
+    if not isinstance(params, dict):
+        raise RobotError(f"{where}: expected an object, got {params!r}")
+    name = params.get("name")
+    if name not in _ROBOTS:
+        raise RobotError(f"{where}: name: unknown robot {name!r}; known robots: "
+                         f"{', '.join(ROBOT_NAMES)}")
+    base = make_robot(name)
+    n = params.get("n_trailers", base.n_trailers)
+    if n != base.n_trailers or isinstance(n, bool):
+        raise RobotError(f"{where}: n_trailers: the {name} has {base.n_trailers}, not {n!r}")
+    change = {}
+    for f in PARAM_FIELDS:
+        if f not in params:
+            continue
+        v = params[f]
+        # The car has no trailers, so no link: 0 is its value.
+        zero_ok = f == "link" and base.n_trailers == 0
+        if (isinstance(v, bool) or not isinstance(v, (int, float, np.number))
+                or not math.isfinite(float(v)) or float(v) < 0 or (float(v) == 0 and not zero_ok)):
+            raise RobotError(f"{where}: {f}: must be a finite number > 0, not {v!r}")
+        change[f] = np.asarray(float(v), dtype=np.float64)
+    if "rect" in params:
+        rect = params["rect"]
+        try:
+            r = np.asarray(rect, dtype=np.float64).reshape(4)
+        except (TypeError, ValueError):
+            raise RobotError(f"{where}: rect: expected [xmin, xmax, ymin, ymax], got "
+                             f"{rect!r}") from None
+        if not (np.all(np.isfinite(r)) and r[0] < r[1] and r[2] < r[3]):
+            raise RobotError(f"{where}: rect: expected finite [xmin, xmax, ymin, ymax] with "
+                             f"xmin < xmax and ymin < ymax, got {r.tolist()}")
+        if not np.array_equal(r, np.asarray(base.rect)):
+            fresh = _make(name, base.n_trailers, 1.0, 1.0, tuple(r), _COVERS[name])
+            change.update(rect=fresh.rect, circle_offsets=fresh.circle_offsets,
+                          circle_radius=fresh.circle_radius)
+    return base.replace(**change)
+
+
+def with_params(robot: Robot, **params) -> Robot:
+    """`robot` with some parameters changed (PARAM_FIELDS and rect), validated as
+    `robot_from_params` does; a new rect gets its footprint circles rebuilt, which
+    `robot.replace(rect=...)` would not do. `robot.replace(v_max=1.5)` is fine for bounds.
+
+    Raises:
+        RobotError: an unknown field or a bad value (naming the field).
+    """
+    unknown = sorted(set(params) - {*PARAM_FIELDS, "rect"})
+    if unknown:
+        raise RobotError(f"unknown robot parameter(s) {', '.join(unknown)}; known: "
+                         f"{', '.join((*PARAM_FIELDS, 'rect'))}")
+    return robot_from_params({**robot_params(robot), **params}, where="with_params")
+
+
+def same_model(a: Robot, b: Robot) -> bool:
+    """True when the two robots have the same name and parameters (`robot_params`)."""
+    return robot_params(a) == robot_params(b)
+
+
 def derivative(robot: Robot, s, u, xp=jnp, trig0=None):
     """Right-hand side of the motion equations.
 

@@ -1,12 +1,17 @@
-"""A necessary condition for reaching the goals: connectivity of the free space eroded by
-the largest disc that every robot state contains.
+"""The checks `plan` runs before any roadmap or search: a start state that is invalid for
+the robot, and goals the robot's footprint certainly cannot reach. Both raise a one-line
+`PlanningError` that names the problem (the body and why; the goal and where).
+
+**Reachability** is a necessary condition: connectivity of the free space eroded by the
+largest disc that every robot state contains.
 
 Every body rectangle contains the disc of radius w (its half-width) centred w in front of
 its rear edge, so along any valid motion that disc's centre keeps a distance >= w from the
 obstacles and stays within `offset` = |rear + w| of the reference point. On the grid, whose
 node values are exact distances, such a path keeps to nodes with value > w - h/sqrt(2)
 (1-Lipschitz), 8-connected. If no such node of the start's component lies within
-`offset + h` of a goal square, that goal is unreachable: no planner can reach it.
+`offset + h` of a goal square, that goal is unreachable: no planner can reach it. The test
+costs ~8 ms on the 1088 x 1088 grid of a 50 m scene (one `scipy.ndimage.label`).
 """
 
 from __future__ import annotations
@@ -15,8 +20,9 @@ import math
 
 import numpy as np
 
-from mgmm_jax.robots.models import Robot
-from mgmm_jax.world.scene import Scene
+from mgmm_jax.errors import PlanningError
+from mgmm_jax.robots.models import Robot, body_corners
+from mgmm_jax.world.scene import Scene, points_in_obstacles
 from mgmm_jax.world.sdf import SdfGrid
 
 
@@ -45,7 +51,9 @@ def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
     win = labels[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3]
     comps = set(win[win > 0].tolist())
     if not comps:
-        return list(range(scene.n_goals))
+        # A valid start always has a free node this close (its disc is clear); none means
+        # the start itself is invalid, which `check_start` reports. Claim nothing here.
+        return []
     ok = np.isin(labels, list(comps))
     out = []
     for g, (cx, cy, hx, hy) in enumerate(scene.goals):
@@ -55,3 +63,112 @@ def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
         if not ok[y0:y1, x0:x1].any():
             out.append(g)
     return out
+
+
+def check_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> None:
+    """Refuse a scene with a goal the robot certainly cannot reach (`unreachable_goals`).
+
+    Raises:
+        PlanningError: one line naming each such goal's index and centre, e.g. "scene 'x':
+            goal 1 at (22.00, 22.00) cannot be reached by the car: ...".
+    """
+    blocked = unreachable_goals(scene, sdf, robot)
+    if not blocked:
+        return
+    where = ", ".join(f"{g} at ({scene.goals[g, 0]:.2f}, {scene.goals[g, 1]:.2f})" for g in blocked)
+    rect = np.asarray(robot.rect, dtype=np.float64)
+    width = float(rect[3] - rect[2])
+    raise PlanningError(
+        f"scene {scene.name!r}: goal{'s' if len(blocked) > 1 else ''} {where} cannot be "
+        f"reached by the {robot.name}: every way from the start is walled off or narrower "
+        f"than its {width:.2f} m wide body")
+
+
+def _body_name(robot: Robot, i: int) -> str:
+    if robot.n_trailers == 0:
+        return f"the {robot.name}'s body"
+    return "the tractor" if i == 0 else f"trailer {i}"
+
+
+def _xy(p) -> str:
+    return f"({p[0]:.2f}, {p[1]:.2f})"
+
+
+def start_problems(scene: Scene, robot: Robot, state) -> list[str]:
+    """What makes `state` invalid for `robot` in `scene`, body by body (exact geometry, the
+    same tests as `world.exact.is_valid_exact`); empty when it is valid.
+
+    Args:
+        state: f[dx] a full robot state (`robot.start_state(scene.start)`).
+
+    Returns:
+        Phrases such as "trailer 2 touches an obstacle near (5.12, 4.90)", "the tractor
+        leaves the bounds [0, 0, 20, 20] (corner at (-0.10, 3.00))", "trailer 3 overlaps
+        trailer 1: the snake folds through itself (hitch angles [0.0, 2.9, 2.9] rad)",
+        "speed v = 3.0 beyond its bound 2.25".
+    """
+    import pymunk
+
+    from mgmm_jax.world.exact import exact_world, rects_overlap
+
+    s = np.asarray(state, dtype=np.float64).reshape(-1)
+    out = []
+    for k, name, bound in ((4, "speed v", robot.v_max), (3, "steering angle psi", robot.psi_max)):
+        if abs(s[k]) > float(bound):
+            out.append(f"{name} = {s[k]:.4g} beyond its bound {float(bound):.4g}")
+    corners = body_corners(robot, s[None])[0]  # [NB, 4, 2]
+    b = np.asarray(scene.bounds, dtype=np.float64)
+    world = exact_world(scene)
+    for i in range(robot.n_bodies):
+        c = corners[i]
+        outside = ~((c[:, 0] >= b[0]) & (c[:, 0] <= b[2]) & (c[:, 1] >= b[1]) & (c[:, 1] <= b[3]))
+        if outside.any():
+            out.append(f"{_body_name(robot, i)} leaves the bounds "
+                       f"[{', '.join(f'{x:g}' for x in b)}] (corner at {_xy(c[outside][0])})")
+            continue
+        shape = pymunk.Poly(None, [tuple(p) for p in c])
+        shape.update(pymunk.Transform.identity())
+        hits = world.space.shape_query(shape)
+        if hits:
+            pts = [q.point_a for h in hits for q in h.contact_point_set.points]
+            near = pts[0] if pts else c.mean(axis=0)
+            out.append(f"{_body_name(robot, i)} touches an obstacle near {_xy(near)}")
+        elif points_in_obstacles(c[:1], scene)[0]:
+            out.append(f"{_body_name(robot, i)} lies inside an obstacle at {_xy(c.mean(axis=0))}")
+    if robot.n_trailers:
+        heads = s[[2, *range(5, robot.dx)]]
+        hitch = np.angle(np.exp(1j * (heads[:-1] - heads[1:])))
+        for i in range(robot.n_bodies):
+            for j in range(i + 2, robot.n_bodies):
+                if rects_overlap(corners[None, i], corners[None, j])[0]:
+                    out.append(f"{_body_name(robot, j)} overlaps {_body_name(robot, i)}: the "
+                               f"{robot.name} folds through itself (hitch angles "
+                               f"{np.round(hitch, 2).tolist()} rad)")
+    return out
+
+
+def check_start(scene: Scene, robot: Robot, start, sdf: SdfGrid | None = None) -> None:
+    """Refuse a start state that is invalid for `robot`, saying which body and why.
+
+    The SDF grid's certificate (when `sdf` is given) settles a start clear of the
+    obstacles; pymunk (`is_valid_exact`) decides the rest, and only an invalid start pays
+    for the explanation.
+
+    Raises:
+        PlanningError: one line, e.g. "scene 'x': the start state [...] is invalid for the
+            snake: trailer 2 touches an obstacle near (5.12, 4.90)".
+    """
+    from mgmm_jax.world.exact import is_valid_exact
+    from mgmm_jax.world.sdf import certified_valid
+
+    start = np.asarray(start, dtype=np.float64)
+    if sdf is not None and certified_valid(sdf, robot, start[None])[0]:
+        return
+    if is_valid_exact(scene, robot, start[None])[0]:
+        return
+    why = start_problems(scene, robot, start) or ["a body touches an obstacle or leaves the bounds"]
+    raise PlanningError(f"scene {scene.name!r}: the start state {np.round(start, 3).tolist()} "
+                        f"is invalid for the {robot.name}: {'; '.join(why)}")
+
+
+__all__ = ["check_goals", "check_start", "start_problems", "unreachable_goals"]
