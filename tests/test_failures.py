@@ -369,3 +369,21 @@ def test_cli_unreachable_goal_in_a_fresh_process(tmp_path):
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
     assert r.stderr.startswith("error: scene 'boxed': goal 1 at (22.00, 22.00) cannot be reached")
+
+
+def test_the_bench_records_an_unreachable_goal_as_a_refused_run(tmp_path):
+    from mgmm_jax.bench.run import Job, run_task
+    from mgmm_jax.bench.tasks import Task
+
+    boxed = tmp_path / "boxed.json"
+    boxed.write_text(json.dumps(BOXED))
+    for planner in planners.PLANNER_NAMES:
+        task = Task("boxed", "car", planner, 0, str(boxed), None, (("scene", "boxed"),))
+        row = run_task(Job(task, 5.0, warmup=False))
+        # mgmm refuses it too, though this scene matches no memory's cell: the goal's error
+        # would come first in plan, the memory's comes first in the bench (read outside the
+        # clock); both are refusals with their message
+        assert row["solved"] == 0 and row["reason"] == "refused", row
+        if planner != "mgmm":
+            assert row["error"].startswith("PlanningError: scene 'boxed': goal 1 at (22.00, "
+                                           "22.00) cannot be reached by the car"), row
