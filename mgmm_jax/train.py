@@ -47,7 +47,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout", type=float, default=0.1,
                    help="share of environments kept out for the logged score (default 0.1)")
     p.add_argument("--eval-every", type=int, default=200)
-    p.add_argument("--combine", default="mean5", help="top1 or mean<n> (default mean5)")
+    p.add_argument("--combine", default="verified",
+                   help="how predict makes distances: verified (retrieved paths checked in "
+                        "the scene), top1 or mean<n> (the seed's)")
+    p.add_argument("--merge", type=float, default=0.0,
+                   help="m: experiences of a pair whose paths are closer than this on average "
+                        "share one cluster of the bundle (0: one per experience, the seed's "
+                        "c_i; training always merges near-identical paths as negatives)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--executor", choices=("process", "ray"), default="process")
     p.add_argument("--ray-address")
@@ -76,7 +82,8 @@ def _cell(args) -> str:
 
 def holdout_scorer(train_exps, eval_exps, data, cfg, combine: str = "mean5"):
     """A cheap held-out score for logging: experiences' centroids from their own images
-    only; the Spearman median of predicted distances against the held-out planned lengths."""
+    only; the Spearman median of the nearest experiences' lengths (mean of n for
+    "mean<n>", 1 for "top1", 5 otherwise) against the held-out planned lengths."""
     import jax
     import jax.numpy as jnp
 
@@ -84,7 +91,8 @@ def holdout_scorer(train_exps, eval_exps, data, cfg, combine: str = "mean5"):
     from mgmm_jax.memory.metrics import spearman_median
     from mgmm_jax.memory.raster import rasterize, stack_geometries
 
-    n = int(combine[4:]) if combine.startswith("mean") and combine[4:].isdigit() else 1
+    n = (int(combine[4:]) if combine.startswith("mean") and combine[4:].isdigit()
+         else 1 if combine == "top1" else 5)
     img = jax.jit(jax.vmap(lambda g: rasterize(g, cfg.raster)))
     train_img = img(data.geom)
     eval_img = img(jax.device_put(stack_geometries([x.scene for x in eval_exps], cfg.raster)))
@@ -155,12 +163,16 @@ def run(args, log=print) -> Path:
     cent = centroids(res.params, data, jax.random.PRNGKey(args.seed + 7), cfg,
                      n=args.centroid_variants)
     meta = {"experiences": len(train_exps), "held_out": len(eval_exps), "steps": args.steps,
-            "variants": args.variants, "batch": args.batch, "seed": args.seed,
+            "merge": args.merge, "variants": args.variants, "batch": args.batch, "seed": args.seed,
             "experience_seconds": round(t_exp, 1), "train_seconds": round(res.seconds, 1),
             "images_per_second": round(res.images_per_second, 1),
             "held_out_spearman": res.history[-1][2] if res.history else None,
             "scenes": str(args.scenes) if args.scenes else "make_family"}
-    mem = build_memory(train_exps, np.asarray(data.labels), cent, res.params, cfg, cell,
+    from mgmm_jax.memory.training import MERGE, cluster_labels
+
+    labels = (np.asarray(data.labels) if args.merge == MERGE
+              else cluster_labels(train_exps, merge=args.merge))
+    mem = build_memory(train_exps, labels, cent, res.params, cfg, cell,
                        combine=args.combine, meta=meta)
     path = save_memory(mem, out)
     log(f"memory {cell}: {path} ({os.path.getsize(path) / 1e6:.2f} MB; training "

@@ -29,7 +29,7 @@ def test_predict_matches_a_per_pair_reference(mem_and_file):
     mem, exps, path = mem_and_file
     loaded = load_memory(path)
     scene = exps[1].scene
-    pred = loaded.predict(scene, k=3)
+    pred = loaded.predict(scene, k=3, combine="mean5")
     p = len(loaded.points)
     assert pred.distances.shape == (p, p) and np.all(np.diag(pred.distances) == 0)
     assert pred.seconds > 0
@@ -54,6 +54,62 @@ def test_predict_matches_a_per_pair_reference(mem_and_file):
         for q in paths:
             assert np.linalg.norm(q[0] - loaded.points[a]) < 1.5
             assert np.linalg.norm(q[-1] - loaded.points[b]) < 1.5
+
+
+def _blocked_reference(scene, mem, xy):
+    """Check points of polyline xy on a fine pixel with an obstacle sample in its 3 x 3
+    window, computed with numpy from the scene's fine occupancy."""
+    from mgmm_jax.memory.raster import fine_occupancy, identity_moves, scene_geometry
+    from mgmm_jax.memory.retrieval import CHECK_SPACING
+    from mgmm_jax.memory.training import resample
+
+    geom = scene_geometry(scene, mem.raster)
+    fine = mem.raster.fine
+    occ = np.asarray(fine_occupancy(geom, *identity_moves(geom), fine)) > 0
+    pad = np.pad(occ, 1)
+    win = np.zeros_like(occ)
+    for dy in range(3):
+        for dx in range(3):
+            win |= pad[dy:dy + fine, dx:dx + fine]
+    pts = resample(xy, CHECK_SPACING)
+    ij = np.clip(np.floor((pts - np.asarray(geom.origin)) * fine / float(geom.size)), 0,
+                 fine - 1).astype(int)
+    return int(win[ij[:, 1], ij[:, 0]].sum())
+
+
+def test_verified_distances_match_a_per_pair_reference(mem_and_file):
+    from mgmm_jax.memory.retrieval import CHECK_SPACING, DETOUR
+
+    _, exps, path = mem_and_file
+    loaded = load_memory(path)
+    scene = exps[2].scene
+    n_c = loaded.centroids.shape[1]
+    pred = loaded.predict(scene, k=n_c, combine="verified", candidates=n_c)
+    p = len(loaded.points)
+    blocked_any = 0
+    for a, b in loaded.pairs:
+        k = pair_index(a, b, p)
+        line = loaded.points[[a, b]]
+        costs = [np.linalg.norm(line[1] - line[0])
+                 + DETOUR * CHECK_SPACING * _blocked_reference(scene, loaded, line)]
+        cand = {}
+        for c in np.flatnonzero(loaded.cvalid[k]):
+            hits = _blocked_reference(scene, loaded, loaded.path(k, c))
+            blocked_any += hits > 0
+            cand[int(c)] = float(loaded.lengths[k, c]) + DETOUR * CHECK_SPACING * hits
+        costs.append(min(cand.values()))
+        # The distance is symmetric: a path reversed is the same geometry.
+        k2 = pair_index(b, a, p)
+        for c in np.flatnonzero(loaded.cvalid[k2]):
+            costs.append(float(loaded.lengths[k2, c]) + DETOUR * CHECK_SPACING
+                         * _blocked_reference(scene, loaded, loaded.path(k2, c)))
+        np.testing.assert_allclose(pred.distances[a, b], min(costs), rtol=1e-5, atol=1e-4)
+        # Paths come cheapest first.
+        got = [cand[int(c)] for c in pred.top[k] if c >= 0]
+        assert got == sorted(got) or np.allclose(got, sorted(got), atol=1e-4)
+        assert np.all((pred.clear[k][pred.top[k] >= 0] >= 0) & (pred.clear[k][pred.top[k] >= 0] <= 1))
+    assert blocked_any > 0  # the scene blocks some retrieved paths: the check is exercised
+    np.testing.assert_allclose(pred.distances, pred.distances.T)
 
 
 def test_round_trip_keeps_everything(mem_and_file):

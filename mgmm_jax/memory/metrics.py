@@ -2,8 +2,11 @@
 
 * `spearman_median`: per environment, the Spearman correlation over its ordered pairs
   between predicted distances and planned lengths; the median over environments.
-* `clear_share`: the share of a polyline's length whose points are at least `clear` metres
-  from every obstacle (the car's half-width), on the scene's SDF grid.
+* `clear_share` (`clear_shares` for many at once): the share of a polyline's length whose
+  points are at least `clear` metres from every obstacle (the car's half-width), on the
+  scene's SDF grid.
+* `tour_regret`: what a distance table costs the tour: the exact open tour chosen on it,
+  costed on the planned lengths, against the best tour on the planned lengths (%).
 """
 
 from __future__ import annotations
@@ -46,6 +49,53 @@ def clear_share(scene: Scene, xy: np.ndarray, clear: float = HALF_WIDTH,
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     w = np.concatenate([[0.0], seg]) * 0.5 + np.concatenate([seg, [0.0]]) * 0.5
     return float(np.sum(w * ok) / max(np.sum(w), 1e-12))
+
+
+def clear_shares(scene: Scene, polylines, clear: float = HALF_WIDTH, spacing: float = 0.1,
+                 sdf=None) -> np.ndarray:
+    """f64[n] `clear_share` of many polylines in one SDF lookup (NaN for fewer than 2 points)."""
+    from mgmm_jax.memory.training import resample
+    from mgmm_jax.world.sdf import scene_sdf, sdf_lookup
+
+    sdf = sdf if sdf is not None else scene_sdf(scene)
+    pts, owner, w = [], [], []
+    out = np.full(len(polylines), np.nan)
+    for i, xy in enumerate(polylines):
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        if len(xy) < 2:
+            continue
+        q = resample(xy, spacing)
+        seg = np.linalg.norm(np.diff(q, axis=0), axis=1)
+        pts.append(q)
+        owner.append(np.full(len(q), i))
+        w.append(np.concatenate([[0.0], seg]) * 0.5 + np.concatenate([seg, [0.0]]) * 0.5)
+    if not pts:
+        return out
+    pts, owner, w = np.concatenate(pts), np.concatenate(owner), np.concatenate(w)
+    ok = np.asarray(sdf_lookup(sdf, pts.astype(np.float32))) >= clear
+    num = np.bincount(owner, weights=w * ok, minlength=len(polylines))
+    den = np.bincount(owner, weights=w, minlength=len(polylines))
+    have = np.unique(owner)
+    out[have] = num[have] / np.maximum(den[have], 1e-12)
+    return out
+
+
+def tour_regret(pred: np.ndarray, true: np.ndarray, start: int) -> float:
+    """Regret (%) of the exact open tour from `start` over the other points chosen on `pred`
+    f64[P,P] and costed on `true` f64[P,P], against the best tour on `true`."""
+    from mgmm_jax.planning.tours import make_tour_solver, tour_cost
+
+    goals = [i for i in range(len(true)) if i != start]
+    sub = np.ix_(goals, goals)
+
+    def best(d):
+        solver = make_tour_solver(np.asarray(d, np.float64)[sub])
+        return solver.tour(np.asarray(d, np.float64)[start, goals], (1 << len(goals)) - 1)[0]
+
+    t_true = np.asarray(true, np.float64)
+    opt = tour_cost(best(t_true), t_true[start, goals], t_true[sub])
+    got = tour_cost(best(pred), t_true[start, goals], t_true[sub])
+    return float(100.0 * (got / opt - 1.0))
 
 
 def straight_distances(points: np.ndarray) -> np.ndarray:

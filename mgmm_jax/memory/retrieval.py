@@ -2,9 +2,18 @@
 
 `Memory.predict(scene, k)` rasterizes the scene once, encodes the image for all K pairs
 (one jitted call), and takes, per pair, the k nearest cluster centroids in that pair's
-latent space (`lax.top_k` over all pairs at once). The predicted a -> b distance combines
-the lengths of the retrieved clusters (`Memory.combine`: "top1", or "mean<n>", the mean of
-the n nearest; the published C++ averages the top 5).
+latent space (`lax.top_k` over all pairs at once). The predicted a -> b distance comes from
+the retrieved clusters (`Memory.combine`):
+
+* "top1" or "mean<n>": the length of the nearest cluster, or the mean of the n nearest
+  (the seed's published C++ averages the top 5);
+* "verified" (the default of new bundles): the 16 nearest clusters and the straight segment
+  are checked against the scene's own occupancy grid (the image the encoder saw, at its
+  fine resolution); each costs its length plus 2 m per metre that runs through an obstacle,
+  the cheapest is the distance, and the returned paths are ordered by that cost. The
+  planned lengths are what the memory knows; the check keeps a path that the new layout
+  blocks from standing for the pair. On held-out published instances it ranks pairs better
+  than the retrieved lengths alone and than the straight line (README, "Motion memory").
 """
 
 from __future__ import annotations
@@ -46,24 +55,60 @@ def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: R
     return idx, -neg, lat
 
 
-@functools.partial(jax.jit, static_argnames=("rcfg",))
-def candidate_clearance(geom, idx, check, cmask, rcfg: RasterConfig):
-    """f32[K,k] share of each candidate path's check points with no obstacle sample in
-    their 3 x 3 fine-pixel window (~0.35-0.7 m) in the scene itself.
+CHECK_SPACING = 0.5  # m between the check points of a retrieved path
+VERIFY_CANDIDATES = 16  # nearest clusters per pair that "verified" checks in the scene
+DETOUR = 2.0  # m of predicted detour per metre of a path that runs through an obstacle
 
-    idx i32[K,k] candidates; check f32[K,C,L,2], cmask bool[K,C,L] cluster check points.
-    """
-    from mgmm_jax.memory.augment import path_pixels, windows
+
+def _scene_window(geom, rcfg: RasterConfig):
+    """bool[F,F]: fine pixels with an obstacle sample in their 3 x 3 neighbourhood."""
+    from mgmm_jax.memory.augment import windows
     from mgmm_jax.memory.raster import fine_occupancy, identity_moves
 
     rot, shift = identity_moves(geom)
     occ = fine_occupancy(geom, rot, shift, rcfg.fine)
-    win = windows(occ[None], 1)[1, 0]
+    return windows(occ[None], 1)[1, 0]
+
+
+def _blocked(win, geom, pts, mask, rcfg: RasterConfig):
+    """i32[...]: check points (pts f32[...,L,2], mask bool[...,L]) on a blocked pixel."""
+    from mgmm_jax.memory.augment import path_pixels
+
+    ij = path_pixels(pts.reshape((-1,) + pts.shape[-2:]), geom, rcfg.fine).reshape(pts.shape)
+    return jnp.sum(win[ij[..., 1], ij[..., 0]] & mask, axis=-1)
+
+
+@functools.partial(jax.jit, static_argnames=("rcfg",))
+def candidate_check(geom, idx, check, cmask, line, lmask, rcfg: RasterConfig):
+    """How much of each candidate path runs through the scene's own obstacles.
+
+    A check point is blocked when an obstacle sample lies in its 3 x 3 fine-pixel window
+    (~0.35-0.7 m on the 144-pixel grid: about the car's half-width).
+
+    Args:
+        idx: i32[K,k] candidate clusters per pair.
+        check: f32[K,C,L,2], cmask: bool[K,C,L] every cluster's check points.
+        line: f32[K,M,2], lmask: bool[K,M] each pair's straight segment's check points.
+
+    Returns:
+        (f32[K,k] blocked share of each candidate's check points, i32[K,k] their blocked
+        count, i32[K] blocked count of the straight segment).
+    """
+    win = _scene_window(geom, rcfg)
     pts = jnp.take_along_axis(check, idx[:, :, None, None], axis=1)  # K,k,L,2
     m = jnp.take_along_axis(cmask, idx[:, :, None], axis=1)
-    ij = path_pixels(pts.reshape((-1,) + pts.shape[2:]), geom, rcfg.fine).reshape(pts.shape)
-    hit = win[ij[..., 1], ij[..., 0]] & m
-    return 1.0 - jnp.sum(hit, -1) / jnp.maximum(jnp.sum(m, -1), 1)
+    hits = _blocked(win, geom, pts, m, rcfg)
+    share = hits / jnp.maximum(jnp.sum(m, -1), 1)
+    return share, hits, _blocked(win, geom, line, lmask, rcfg)
+
+
+def candidate_clearance(geom, idx, check, cmask, rcfg: RasterConfig):
+    """f32[K,k] share of each candidate path's check points that are clear in the scene
+    (see `candidate_check`)."""
+    k = idx.shape[0]
+    line = jnp.zeros((k, 1, 2), jnp.float32)
+    share, _, _ = candidate_check(geom, idx, check, cmask, line, jnp.zeros((k, 1), bool), rcfg)
+    return 1.0 - share
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,6 +119,8 @@ class Prediction:
         distances: f64[P,P] predicted a -> b distance (memory point order), 0 on the diagonal.
         top: i64[K,k] retrieved clusters per pair, best first (-1: fewer than k clusters).
         latent_distance: f64[K,k] their distance in the pair's latent space.
+        clear: f64[K,k] share of each returned path that is clear in the scene (NaN where
+            the prediction did not check it: "top1"/"mean<n>" without rerank).
         seconds: wall time of the prediction (raster + encode + retrieve).
     """
 
@@ -81,6 +128,7 @@ class Prediction:
     distances: np.ndarray
     top: np.ndarray
     latent_distance: np.ndarray
+    clear: np.ndarray
     seconds: float
 
     def paths(self, a: int, b: int) -> list[np.ndarray]:
@@ -104,7 +152,7 @@ class Memory:
         lengths: f32[K,C] mean planned length of each cluster's experiences.
         path_offsets: i64[K*C+1]; path_xy: f32[N,2]: cluster c of pair k's path is
             path_xy[path_offsets[k*C+c]:path_offsets[k*C+c+1]].
-        combine: how the top-k lengths make the predicted distance ("top1" or "mean<n>").
+        combine: how `predict` makes the distances ("verified", "top1" or "mean<n>").
         meta: free information (training settings, versions, timings).
     """
 
@@ -119,7 +167,7 @@ class Memory:
     lengths: np.ndarray
     path_offsets: np.ndarray
     path_xy: np.ndarray
-    combine: str = "mean5"
+    combine: str = "verified"
     meta: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
@@ -185,60 +233,101 @@ class Memory:
             n = int(combine[4:] or top.shape[1])
             return np.nanmean(lens[:, :n], axis=1).astype(np.float64)
         raise MgmmError(f"memory {self.cell}: unknown distance combination {combine!r} "
-                        "(top1 or mean<n>)")
+                        "(top1, mean<n> or verified)")
 
     def _checks(self):
-        """(f32[K,C,L,2], bool[K,C,L]) every cluster path at 0.5 m, for `rerank`."""
+        """(f32[K,C,L,2], bool[K,C,L], f32[K,M,2], bool[K,M]) the check points, every
+        `CHECK_SPACING` m, of every cluster path and of every pair's straight segment."""
         if getattr(self, "_check", None) is None:
             from mgmm_jax.memory.training import resample
 
+            def padded(polys):
+                n = max(64, -(-max(len(r) for r in polys) // 64) * 64)
+                pts = np.zeros((len(polys), n, 2), np.float32)
+                m = np.zeros((len(polys), n), bool)
+                for i, r in enumerate(polys):
+                    pts[i, :len(r)], m[i, :len(r)] = r, True
+                return pts, m
+
             k, c = self.cvalid.shape
-            res = [resample(self.path(i, j), 0.5) if self.cvalid[i, j] else np.zeros((0, 2))
-                   for i in range(k) for j in range(c)]
-            n = max(64, -(-max(len(r) for r in res) // 64) * 64)
-            pts = np.zeros((k * c, n, 2), np.float32)
-            m = np.zeros((k * c, n), bool)
-            for i, r in enumerate(res):
-                pts[i, :len(r)], m[i, :len(r)] = r, True
-            self._check = jax.device_put((pts.reshape(k, c, n, 2), m.reshape(k, c, n)))
+            res = [resample(self.path(i, j), CHECK_SPACING) if self.cvalid[i, j]
+                   else np.zeros((0, 2)) for i in range(k) for j in range(c)]
+            pts, m = padded(res)
+            pr = self.pairs
+            line, lm = padded([resample(self.points[[a, b]], CHECK_SPACING) for a, b in pr])
+            self._check = jax.device_put((pts.reshape(k, c, -1, 2), m.reshape(k, c, -1),
+                                          line, lm))
         return self._check
 
     def predict(self, scene: Scene, k: int = 5, combine: str | None = None,
-                rerank: int = 0) -> Prediction:
+                rerank: int = 0, candidates: int = VERIFY_CANDIDATES,
+                detour: float = DETOUR) -> Prediction:
         """Retrieve every pair's k best experiences for a scene (see the module doc).
 
-        rerank: if > k, take that many nearest clusters and order them by how clear their
-            path is in the scene's own occupancy grid (then by latent distance) before
-            keeping k: a check of the retrieved paths, not part of the seed's retrieval.
+        combine: "top1", "mean<n>" (the seed's: lengths of the nearest clusters), or
+            "verified": the `candidates` nearest clusters of each pair and its straight
+            segment are checked in the scene's own occupancy grid; each costs its length
+            plus `detour` times the length of it that runs through obstacles; the
+            predicted distance is the cheapest of a -> b's and b -> a's candidates (a
+            reversed path is the same geometry), and the paths are ordered by that cost.
+        rerank: with "top1"/"mean<n>", if > k, take that many nearest clusters and order
+            them by how clear their path is in the scene (then by latent distance).
         """
         t0 = time.perf_counter()
         self.match(scene)
         if k < 1:
             raise MgmmError(f"memory {self.cell}: k must be >= 1, got {k}")
-        kk = min(int(k), self.centroids.shape[1])
         how = combine or self.combine
-        n_comb = int(how[4:]) if how.startswith("mean") and how[4:].isdigit() else kk
-        kq = min(max(kk, n_comb), self.centroids.shape[1])
+        n_c = self.centroids.shape[1]
+        kk = min(int(k), n_c)
+        if how == "verified":
+            kq = min(max(kk, int(candidates)), n_c)
+        else:
+            n_comb = int(how[4:]) if how.startswith("mean") and how[4:].isdigit() else kk
+            kq = min(max(kk, n_comb, int(rerank)), n_c)
         geom = scene_geometry(scene, self.raster)
         params, cents, cvalid = self._dev()
-        kq = min(max(kq, int(rerank)), self.centroids.shape[1])
         idx, dist, _ = retrieve_kernel(params, geom, cents, cvalid, self.encoder, self.raster, kq)
-        if rerank:
-            check, cmask = self._checks()
-            clear = candidate_clearance(geom, idx, check, cmask, self.raster)
-            clear = jnp.where(jnp.isfinite(dist), clear, -1.0)  # padding (fewer clusters) last
-            order = jnp.lexsort((dist, -jnp.round(clear, 2)), axis=-1)
+        clear = None
+        if how == "verified" or rerank:
+            check, cmask, line, lmask = self._checks()
+            share, hits, line_hits = candidate_check(geom, idx, check, cmask, line, lmask,
+                                                     self.raster)
+            clear = jnp.where(jnp.isfinite(dist), 1.0 - share, -1.0)  # padding last
+            if how == "verified":
+                lens = jnp.take_along_axis(jnp.asarray(np.nan_to_num(self.lengths, nan=0.0)),
+                                           idx, axis=1)
+                cost = jnp.where(jnp.isfinite(dist), lens + detour * CHECK_SPACING * hits,
+                                 jnp.inf)
+                order = jnp.lexsort((dist, cost), axis=-1)
+            else:
+                order = jnp.lexsort((dist, -jnp.round(clear, 2)), axis=-1)
             idx = jnp.take_along_axis(idx, order, axis=1)
             dist = jnp.take_along_axis(dist, order, axis=1)
+            clear = jnp.take_along_axis(clear, order, axis=1)
         idx, dist = np.asarray(idx).astype(np.int64), np.asarray(dist, np.float64)
         idx = np.where(np.isfinite(dist), idx, -1)
-        flat = self.combined(idx, combine)
+        if how == "verified":
+            cost = np.take_along_axis(np.asarray(cost, np.float64), np.asarray(order), axis=1)
+            straight = (np.linalg.norm(self.points[self.pairs[:, 1]]
+                                       - self.points[self.pairs[:, 0]], axis=1)
+                        + detour * CHECK_SPACING * np.asarray(line_hits, np.float64))
+            flat = np.minimum(cost[:, 0], straight)
+        else:
+            flat = self.combined(idx, combine)
         p = len(self.points)
         d = np.zeros((p, p))
         pr = self.pairs
         d[pr[:, 0], pr[:, 1]] = flat
+        if how == "verified":
+            # A path reversed is the same geometry, so b -> a's candidates bound a -> b too;
+            # our planned lengths differ by direction only through the planner's noise.
+            d = np.minimum(d, d.T)
+        clear = (np.full(idx.shape, np.nan) if clear is None
+                 else np.where(idx >= 0, np.asarray(clear, np.float64), np.nan))
         return Prediction(memory=self, distances=d, top=idx[:, :kk],
-                          latent_distance=dist[:, :kk], seconds=time.perf_counter() - t0)
+                          latent_distance=dist[:, :kk], clear=clear[:, :kk],
+                          seconds=time.perf_counter() - t0)
 
 
 # --------------------------------------------------------------------------- building
@@ -270,7 +359,7 @@ def simplify(xy: np.ndarray, tol: float = 0.05) -> np.ndarray:
 
 
 def build_memory(exps, labels: np.ndarray, cent: np.ndarray, params, cfg, cell: str,
-                 robot: str = "car", combine: str = "mean5", path_tol: float = 0.05,
+                 robot: str = "car", combine: str = "verified", path_tol: float = 0.05,
                  meta: dict | None = None) -> Memory:
     """A Memory from training: one cluster per label of each pair.
 

@@ -1,0 +1,198 @@
+"""Held-out quality of a cell's motion memory, beside its simple baselines.
+
+    python experiments/memory_quality.py --shards DIR --train 0-99 --eval 100-199 \
+        --steps 1000 --out quality.json [--bundle memory.npz]
+
+DIR holds one experience shard per environment (`env-00000.npz`, made by
+`python -m mgmm_jax.train --work DIR` or `mgmm_jax.memory.experiences.make_experiences`);
+shard i is environment i (for the published cells, published instance i). The memory is
+trained on the --train shards only (no tuning on --eval) and measured on the --eval ones:
+
+* spearman: per environment, Spearman over its ordered pairs between a predictor's
+  distances and our planned lengths; the median over environments. Predictors: the
+  memory's "verified", "mean5" (the seed's) and "top1" distances; "straight" (the straight
+  line); "straight-checked" (the straight segment with the same obstacle check and detour
+  penalty as "verified", but no memory); "library-checked" (every training path of the
+  pair checked that way: the memory's paths without its encoder); "reverse-truth" (the
+  planned b -> a length for a -> b: how far our own planned lengths agree with themselves,
+  a ceiling for any predictor).
+* regret: the exact open tour from the scene's start chosen on each predictor's distances,
+  costed with the planned lengths, against the best tour on them (%); median and mean.
+* clear: for the top-1 path, the share of its length at least 0.45 m from every obstacle
+  (median), and the share of pairs where that is 100 %; the same for the best of the top 5;
+  baselines the straight segment and a random training experience of the pair.
+* predict_ms: warm `predict` per scene (median, max), on this process's cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _range(text: str) -> list[int]:
+    lo, _, hi = text.partition("-")
+    return list(range(int(lo), int(hi or lo) + 1))
+
+
+def main(argv=None) -> int:
+    import jax
+
+    from mgmm_jax.atomic import write_text_atomic
+    from mgmm_jax.memory.bundle import load_memory, save_memory
+    from mgmm_jax.memory.dataset import EnvExperiences, shard_path
+    from mgmm_jax.memory.metrics import (clear_shares, spearman_median, straight_distances,
+                                         tour_regret)
+    from mgmm_jax.memory.retrieval import CHECK_SPACING, DETOUR, build_memory
+    from mgmm_jax.memory.training import (TrainConfig, centroids, cluster_labels, prepare,
+                                          resample, train)
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--shards", required=True)
+    p.add_argument("--train", default="0-99")
+    p.add_argument("--eval", default="100-199")
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--merge", type=float, default=None,
+                   help="m: paths closer than this share one cluster in the bundle "
+                        "(default: the training's)")
+    p.add_argument("--candidates", type=int, default=16, help="clusters 'verified' checks")
+    p.add_argument("--bundle", help="write the trained memory here (and reuse it if present)")
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+
+    def load(ids):
+        out = [EnvExperiences.load(shard_path(args.shards, i)) for i in ids]
+        return [x for x in out if x.ok.any()]
+
+    tr, ev = load(_range(args.train)), load(_range(args.eval))
+    cell = tr[0].cell
+    cfg = TrainConfig()
+    t0 = time.perf_counter()
+    if args.bundle and Path(args.bundle).exists():
+        mem = load_memory(args.bundle)
+        t_train = None
+    else:
+        data = prepare(tr, cfg)
+        res = train(data, cfg, args.steps, seed=args.seed, progress=False, log=lambda *_: None)
+        cent = centroids(res.params, data, jax.random.PRNGKey(args.seed + 7), cfg)
+        labels = (np.asarray(data.labels) if args.merge is None
+                  else cluster_labels(tr, merge=args.merge))
+        mem = build_memory(tr, labels, cent, res.params, cfg, cell,
+                           combine="verified",
+                           meta={"experiences": len(tr), "steps": args.steps,
+                                 "train_seconds": round(res.seconds, 1),
+                                 "shards": str(args.shards), "train": args.train})
+        t_train = time.perf_counter() - t0
+        if args.bundle:
+            save_memory(mem, args.bundle)
+    pr = mem.pairs
+    k_pairs = len(pr)
+    rev = np.array([int(np.flatnonzero((pr[:, 0] == b) & (pr[:, 1] == a))[0]) for a, b in pr])
+    line = straight_distances(mem.points)
+
+    # The library baseline: every training path of each pair, checked like "verified".
+    from mgmm_jax.memory.retrieval import _blocked, _scene_window
+    from mgmm_jax.memory.raster import scene_geometry
+
+    lib = [[resample(x.paths[j], CHECK_SPACING) for x in tr if x.ok[j]] for j in range(k_pairs)]
+    lib_len = [[float(x.length[j]) for x in tr if x.ok[j]] for j in range(k_pairs)]
+    n_e = max(len(r) for r in lib)
+    n_l = max(max((len(q) for q in r), default=1) for r in lib)
+    lib_pts = np.zeros((k_pairs, n_e, n_l, 2), np.float32)
+    lib_m = np.zeros((k_pairs, n_e, n_l), bool)
+    lib_l = np.full((k_pairs, n_e), np.inf)
+    for j in range(k_pairs):
+        for i, q in enumerate(lib[j]):
+            lib_pts[j, i, :len(q)], lib_m[j, i, :len(q)], lib_l[j, i] = q, True, lib_len[j][i]
+    _, _, line_pts, line_m = mem._checks()
+
+    @jax.jit
+    def lib_hits(geom):
+        win = _scene_window(geom, mem.raster)
+        return (_blocked(win, geom, lib_pts, lib_m, mem.raster),
+                _blocked(win, geom, line_pts, line_m, mem.raster))
+
+    names = ["verified", "verified-sym", "mean5", "top1", "straight", "straight-checked", "library-checked",
+             "reverse-truth"]
+    pred = {n: [] for n in names}
+    truth, regrets = [], {n: [] for n in names}
+    clear = {n: [] for n in ("top1", "best5", "straight", "random")}
+    secs = []
+    rng = np.random.default_rng(args.seed)
+    for x in ev:
+        t = np.where(x.ok, x.length, np.nan)
+        truth.append(t)
+        mem.predict(x.scene, k=5)  # warm (first call per bucket compiles)
+        pv = mem.predict(x.scene, k=5, combine="verified", candidates=args.candidates)
+        secs.append(pv.seconds)
+        pm = mem.predict(x.scene, k=5, combine="mean5")
+        lh, sh = (np.asarray(a, np.float64) for a in lib_hits(scene_geometry(x.scene, mem.raster)))
+        row = {
+            "verified": pv.distances[pr[:, 0], pr[:, 1]],
+            "verified-sym": np.minimum(pv.distances[pr[:, 0], pr[:, 1]],
+                                       pv.distances[pr[:, 1], pr[:, 0]]),
+            "mean5": pm.distances[pr[:, 0], pr[:, 1]],
+            "top1": mem.combined(pm.top, "top1"),
+            "straight": line,
+            "straight-checked": line + DETOUR * CHECK_SPACING * sh,
+            "library-checked": np.minimum((lib_l + DETOUR * CHECK_SPACING * lh).min(1),
+                                          line + DETOUR * CHECK_SPACING * sh),
+            "reverse-truth": t[rev],
+        }
+        for n in names:
+            pred[n].append(row[n])
+        if np.isfinite(t).all():
+            start = int(mem.match(x.scene)[0])
+            tm = np.zeros((len(mem.points),) * 2)
+            tm[pr[:, 0], pr[:, 1]] = t
+            for n in names:
+                m = np.zeros_like(tm)
+                m[pr[:, 0], pr[:, 1]] = row[n]
+                regrets[n].append(tour_regret(m, tm, start))
+        polys, tags = [], []
+        for j, (a, b) in enumerate(pr):
+            if not x.ok[j]:
+                continue
+            paths = pv.paths(a, b)
+            if not paths:
+                continue
+            others = [i for i in range(len(tr)) if tr[i].ok[j]]
+            rand = tr[others[rng.integers(len(others))]].paths[j]
+            polys += paths + [mem.points[[a, b]], rand]
+            tags += [("top1", j)] + [("alt", j)] * (len(paths) - 1) + [("straight", j),
+                                                                        ("random", j)]
+        shares = clear_shares(x.scene, polys)
+        best = {}
+        for (tag, j), v in zip(tags, shares):
+            if tag in ("top1", "alt"):
+                best[j] = max(best.get(j, -1.0), v)
+            if tag != "alt":
+                clear[tag].append(v)
+        clear["best5"] += list(best.values())
+    truth = np.stack(truth)
+    out = {
+        "cell": cell, "train": args.train, "eval": args.eval, "train_envs": len(tr),
+        "eval_envs": len(ev), "steps": args.steps, "merge": args.merge,
+        "candidates": args.candidates, "train_seconds": t_train,
+        "clusters_per_pair": float(mem.cvalid.sum(1).mean()),
+        "spearman": {n: spearman_median(np.stack(v), truth) for n, v in pred.items()},
+        "regret_median": {n: float(np.median(v)) for n, v in regrets.items() if v},
+        "regret_mean": {n: float(np.mean(v)) for n, v in regrets.items() if v},
+        "clear_median": {n: float(np.median(v)) for n, v in clear.items()},
+        "clear_full": {n: float(np.mean(np.asarray(v) >= 0.999)) for n, v in clear.items()},
+        "predict_ms": {"median": 1e3 * float(np.median(secs)), "max": 1e3 * float(max(secs))},
+    }
+    text = json.dumps(out, indent=1)
+    write_text_atomic(args.out, text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
