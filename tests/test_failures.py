@@ -230,8 +230,8 @@ def test_a_passage_narrower_than_the_car_blocks_the_car_not_the_snake():
       r"trailer 3 leaves the bounds"]),
     # hitch angles of 3 rad fold the snake through itself
     ([], [10, 5, 0, 0, 0, 0, 3.0, 0.0], "snake",
-     [r"trailer 2 overlaps the tractor: the snake folds through itself \(hitch angles "
-      r"\[0\.0, -3\.0, 3\.0\] rad\)"]),
+     [(r"trailer 2 overlaps the tractor: the snake folds through itself \(hitch angles "
+       r"\[0\.0, -3\.0, 3\.0\] rad\)")]),
     ([], [10, 5, 0, 0.0, 3.0], "snake", [r"speed v = 3 beyond its bound 2\.25"]),
     ([], [10, 5, 0, 2.0, 0.0], "car", [r"steering angle psi = 2 beyond its bound 1\.5"]),
     ([{"circle": {"center": [7.0, 5.0], "radius": 0.5}}], [5, 5, 0, 0, 0], "car",
@@ -242,7 +242,7 @@ def test_an_invalid_start_says_which_body_and_why(obstacles, start, robot, says)
     with pytest.raises(mg.PlanningError) as err:
         mg.plan(scene, robot, "dromos")
     msg = str(err.value)
-    assert msg.startswith(f"scene 'tail': the start state ") and f"invalid for the {robot}: " in msg
+    assert msg.startswith("scene 'tail': the start state ") and f"invalid for the {robot}: " in msg
     assert "\n" not in msg
     for pattern in says:
         assert re.search(pattern, msg), (pattern, msg)
@@ -348,14 +348,14 @@ def test_cli_scene_mistakes_exit_2_with_one_line(tmp_path, capsys):
     tail.write_text(json.dumps({**BOXED, "name": "tail", "goals": BOXED["goals"][:1],
                                 "obstacles": [{"box": {"center": [3.0, 5.0],
                                                        "half_extent": [0.2, 1]}}]}))
-    for argv, says in [([str(boxed)], "error: scene 'boxed': goal 1 at (22.00, 22.00) cannot "
-                        "be reached by the car"),
+    for argv, says in [([str(boxed)], ("error: scene 'boxed': goal 1 at (22.00, 22.00) cannot "
+                                        "be reached by the car")),
                        ([str(boxed), "--planner", "sequential-rrt", "--robot", "snake"],
-                        "error: scene 'boxed': goal 1 at (22.00, 22.00) cannot be reached by "
-                        "the snake"),
+                        ("error: scene 'boxed': goal 1 at (22.00, 22.00) cannot be reached by "
+                         "the snake")),
                        ([str(tail), "--robot", "snake"],
-                        "error: scene 'tail': the start state [5.0, 5.0, 0.0, 0.0, 0.0, 0.0, "
-                        "0.0, 0.0] is invalid for the snake: trailer 3 touches an obstacle")]:
+                        ("error: scene 'tail': the start state [5.0, 5.0, 0.0, 0.0, 0.0, 0.0, "
+                         "0.0, 0.0] is invalid for the snake: trailer 3 touches an obstacle"))]:
         rc, out, err = _cli(argv, capsys)
         assert rc == 2 and out == "", (argv, out)
         assert err.count("\n") == 1 and err.startswith(says), err
@@ -365,7 +365,7 @@ def test_cli_unreachable_goal_in_a_fresh_process(tmp_path):
     boxed = tmp_path / "boxed.json"
     boxed.write_text(json.dumps(BOXED))
     r = subprocess.run([sys.executable, "-m", "mgmm_jax.plan", str(boxed), "--planner", "mgmm"],
-                       capture_output=True, text=True, timeout=300)
+                       check=False, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
     assert r.stderr.startswith("error: scene 'boxed': goal 1 at (22.00, 22.00) cannot be reached")
@@ -387,3 +387,22 @@ def test_the_bench_records_an_unreachable_goal_as_a_refused_run(tmp_path):
         if planner != "mgmm":
             assert row["error"].startswith("PlanningError: scene 'boxed': goal 1 at (22.00, "
                                            "22.00) cannot be reached by the car"), row
+
+
+def test_cli_unsolved_run_prints_the_goals_and_keeps_the_partial(monkeypatch, tmp_path, capsys):
+    spec = planners.PLANNERS["dromos"]
+    monkeypatch.setitem(planners.PLANNERS, "dromos",
+                        planners._Planner(_subset_planner(spec.fn, 2), spec.config))
+    out, png = tmp_path / "sol.json", tmp_path / "sol.png"
+    rc, stdout, err = _cli([str(SMALL), "--time-limit", "120", "--out", str(out), "--png",
+                            str(png)], capsys)
+    assert rc == 1, err
+    line = stdout.strip()
+    assert "\n" not in line
+    assert re.search(r"random-4-000 dromos car seed=0: not solved \(time_limit: goal 2 not "
+                     r"reached \(reached [01], [01]\)\) after .*; partial trajectory \d+ steps, "
+                     r"[\d.]+ m to goal [01] -> ", line), line
+    sol = load_solution(out)
+    assert not sol.solved and len(sol.states) == 0 and sorted(sol.partial.goal_order) == [0, 1]
+    assert verify_partial(mg.load_scene(SMALL), sol.partial, solution_robot(sol)).ok
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
