@@ -11,7 +11,8 @@ obstacles and stays within `offset` = |rear + w| of the reference point. On the 
 node values are exact distances, such a path keeps to nodes with value > w - h/sqrt(2)
 (1-Lipschitz), 8-connected. If no such node of the start's component lies within
 `offset + h` of a goal square, that goal is unreachable: no planner can reach it. The test
-costs ~8 ms on the 1088 x 1088 grid of a 50 m scene (one `scipy.ndimage.label`).
+costs ~3 ms on the 1088 x 1088 grid of a 50 m scene (`scipy.ndimage.label` on 2 x 2
+blocks).
 """
 
 from __future__ import annotations
@@ -26,8 +27,21 @@ from mgmm_jax.world.scene import Scene, points_in_obstacles
 from mgmm_jax.world.sdf import SdfGrid
 
 
+def _pool2(mask: np.ndarray) -> np.ndarray:
+    """bool[ceil(n0/2), ceil(n1/2)]: each 2 x 2 block of `mask` holds a True."""
+    n0, n1 = mask.shape
+    m = np.zeros((n0 + n0 % 2, n1 + n1 % 2), dtype=bool)
+    m[:n0, :n1] = mask
+    return m[0::2, 0::2] | m[1::2, 0::2] | m[0::2, 1::2] | m[1::2, 1::2]
+
+
 def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
-    """Indices of the goals that are certainly unreachable from the start (often empty)."""
+    """Indices of the goals that are certainly unreachable from the start (often empty).
+
+    The free nodes are labelled on 2 x 2 blocks (a block is free when one of its nodes is):
+    an 8-connected path of nodes maps to an 8-connected path of their blocks, so the
+    blocks' components only merge the nodes' (the test stays sound, ~4x cheaper; it can
+    miss a wall thinner than two grid cells)."""
     from scipy import ndimage
 
     values = np.asarray(sdf.values)
@@ -41,26 +55,34 @@ def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
     ys = origin[1] + h * np.arange(values.shape[0])
     xs = origin[0] + h * np.arange(values.shape[1])
     # The disc stays inside the bounds too.
-    free &= ((ys[:, None] >= b[1] + w - h) & (ys[:, None] <= b[3] - w + h)
-             & (xs[None, :] >= b[0] + w - h) & (xs[None, :] <= b[2] - w + h))
-    labels, _ = ndimage.label(free, structure=np.ones((3, 3), dtype=bool))
+    y0 = int(np.searchsorted(ys, b[1] + w - h, side="left"))
+    y1 = int(np.searchsorted(ys, b[3] - w + h, side="right"))
+    x0 = int(np.searchsorted(xs, b[0] + w - h, side="left"))
+    x1 = int(np.searchsorted(xs, b[2] - w + h, side="right"))
+    inside = np.zeros_like(free)
+    inside[y0:y1, x0:x1] = True
+    free &= inside
+    labels, _ = ndimage.label(_pool2(free), structure=np.ones((3, 3), dtype=bool))
     start = np.asarray(scene.start[:2], dtype=np.float64)
     th = float(scene.start[2])
     centre = start + (rect[0] + w) * np.array([math.cos(th), math.sin(th)])
     i, j = np.round((centre[::-1] - origin[::-1]) / h).astype(int)
-    win = labels[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3]
-    comps = set(win[win > 0].tolist())
-    if not comps:
+    win = labels[max(i - 2, 0) // 2:(i + 2) // 2 + 1, max(j - 2, 0) // 2:(j + 2) // 2 + 1]
+    comps = np.unique(win[win > 0])
+    if not len(comps):
         # A valid start always has a free node this close (its disc is clear); none means
         # the start itself is invalid, which `check_start` reports. Claim nothing here.
         return []
-    ok = np.isin(labels, list(comps))
     out = []
+    r = offset + h
     for g, (cx, cy, hx, hy) in enumerate(scene.goals):
-        r = offset + h
-        x0, x1 = np.searchsorted(xs, [cx - hx - r, cx + hx + r])
-        y0, y1 = np.searchsorted(ys, [cy - hy - r, cy + hy + r])
-        if not ok[y0:y1, x0:x1].any():
+        gx0, gx1 = np.searchsorted(xs, [cx - hx - r, cx + hx + r])
+        gy0, gy1 = np.searchsorted(ys, [cy - hy - r, cy + hy + r])
+        if gx1 <= gx0 or gy1 <= gy0:
+            out.append(g)
+            continue
+        near = labels[gy0 // 2:(gy1 - 1) // 2 + 1, gx0 // 2:(gx1 - 1) // 2 + 1]
+        if not np.isin(near, comps).any():
             out.append(g)
     return out
 
