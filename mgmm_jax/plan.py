@@ -36,12 +36,20 @@ def pin_to_one_core() -> None:
         pass
 
 
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one `error:` line (exit 2), like every other refusal
+    of the command, instead of the usage text and the error."""
+
+    def error(self, message):
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
     from mgmm_jax.planners import PLANNER_NAMES
     from mgmm_jax.robots import ROBOT_NAMES
 
-    ap = argparse.ArgumentParser(prog="python -m mgmm_jax.plan", description=__doc__.split("\n")[0],
-                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = _OneLineParser(prog="python -m mgmm_jax.plan", description=__doc__.split("\n")[0],
+                        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("scene", nargs="?", help="mgmm-scene/1 file (default: the packaged "
                     "example maze-9-001)")
     ap.add_argument("--example", help="a packaged example scene by name: "

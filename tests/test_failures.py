@@ -341,6 +341,18 @@ def test_cli_bad_arguments_exit_2_with_one_line(args, says, capsys):
     assert err.count("\n") == 1 and err.startswith(says), err
 
 
+@pytest.mark.parametrize(("args", "says"), [
+    (["--seed", "abc"], "error: argument --seed: invalid int value: 'abc'"),
+    (["--time-limit", "soon"], "error: argument --time-limit: invalid float value: 'soon'"),
+    (["--robot", "tank"], "error: argument --robot: invalid choice: 'tank'"),
+])
+def test_cli_usage_errors_are_one_line_too(args, says, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        plan_main([*args, "--all-cores"])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and err.startswith(says), err
+
+
 def test_cli_scene_mistakes_exit_2_with_one_line(tmp_path, capsys):
     boxed = tmp_path / "boxed.json"
     boxed.write_text(json.dumps(BOXED))
