@@ -13,8 +13,8 @@ Why points and not polygon edge tests: a 48 x 48 even-odd test over ~2,000 padde
 ~40 ms per image on this CPU; the scatter of ~20k points costs ~0.1 ms, so variants can be
 made on the fly while training (no variant images on disk).
 
-Shapes are padded to buckets (obstacles to a power of two >= 64, points to a multiple of
-2048; padded points carry weight 0) so one compile serves every scene of a cell.
+Shapes are padded to buckets (obstacles to a power of two >= 64, points to a power of two
+>= 16384; padded points carry weight 0) so one compile serves every published scene.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from mgmm_jax.world.families import raster_window
 from mgmm_jax.world.scene import Circle, Scene
 
 CIRCLE_SIDES = 32
+POINT_BUCKET = 16384
 BIG_RADIUS = 6.0  # m: obstacles this large (rings, long walls) are only jittered, never shuffled
 WALL_TOL = 1e-3
 
@@ -178,7 +179,9 @@ def scene_geometry(scene: Scene, cfg: RasterConfig = RasterConfig(),
     n = sum(len(s) for s in pts)
     o = len(polys)
     no = n_obstacles or _pow2(o, 64)
-    npt = n_points or max(4096, -(-n // 2048) * 2048)  # buckets of 2048 points
+    # One bucket holds every published scene (5.6k-12.5k points): a warm process never
+    # recompiles the retrieval for a new scene; padding costs ~0.1 ms per image.
+    npt = n_points or _pow2(n, POINT_BUCKET)
     if o > no or n > npt:
         raise ValueError(f"scene {scene.name!r}: {o} obstacles / {n} points exceed the "
                          f"padding {no} / {npt}")
