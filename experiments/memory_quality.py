@@ -46,11 +46,21 @@ def main(argv=None) -> int:
     from mgmm_jax.atomic import write_text_atomic
     from mgmm_jax.memory.bundle import load_memory, save_memory
     from mgmm_jax.memory.dataset import EnvExperiences, shard_path
-    from mgmm_jax.memory.metrics import (clear_shares, spearman_median, straight_distances,
-                                         tour_regret)
+    from mgmm_jax.memory.metrics import (
+        clear_shares,
+        spearman_median,
+        straight_distances,
+        tour_regret,
+    )
     from mgmm_jax.memory.retrieval import CHECK_SPACING, DETOUR, build_memory
-    from mgmm_jax.memory.training import (TrainConfig, centroids, cluster_labels, prepare,
-                                          resample, train)
+    from mgmm_jax.memory.training import (
+        TrainConfig,
+        centroids,
+        cluster_labels,
+        prepare,
+        resample,
+        train,
+    )
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--shards", required=True)
@@ -61,7 +71,9 @@ def main(argv=None) -> int:
     p.add_argument("--merge", type=float, default=None,
                    help="m: paths closer than this share one cluster in the bundle "
                         "(default: the training's)")
-    p.add_argument("--candidates", type=int, default=16, help="clusters 'verified' checks")
+    p.add_argument("--candidates", default="all",
+                   help="clusters 'verified' checks (all, or a number); a comma list adds a "
+                        "'verified-c<N>' row per further value")
     p.add_argument("--bundle", help="write the trained memory here (and reuse it if present)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
@@ -97,8 +109,8 @@ def main(argv=None) -> int:
     line = straight_distances(mem.points)
 
     # The library baseline: every training path of each pair, checked like "verified".
-    from mgmm_jax.memory.retrieval import _blocked, _scene_window
     from mgmm_jax.memory.raster import scene_geometry
+    from mgmm_jax.memory.retrieval import _blocked, _scene_window
 
     lib = [[resample(x.paths[j], CHECK_SPACING) for x in tr if x.ok[j]] for j in range(k_pairs)]
     lib_len = [[float(x.length[j]) for x in tr if x.ok[j]] for j in range(k_pairs)]
@@ -118,7 +130,9 @@ def main(argv=None) -> int:
         return (_blocked(win, geom, lib_pts, lib_m, mem.raster),
                 _blocked(win, geom, line_pts, line_m, mem.raster))
 
-    names = ["verified", "verified-sym", "mean5", "top1", "straight", "straight-checked", "library-checked",
+    cands = [None if c == "all" else int(c) for c in str(args.candidates).split(",")]
+    extra = [f"verified-c{c}" for c in cands[1:]]
+    names = ["verified", *extra, "mean5", "top1", "straight", "straight-checked", "library-checked",
              "reverse-truth"]
     pred = {n: [] for n in names}
     truth, regrets = [], {n: [] for n in names}
@@ -128,15 +142,17 @@ def main(argv=None) -> int:
     for x in ev:
         t = np.where(x.ok, x.length, np.nan)
         truth.append(t)
-        mem.predict(x.scene, k=5)  # warm (first call per bucket compiles)
-        pv = mem.predict(x.scene, k=5, combine="verified", candidates=args.candidates)
+        for c in cands:  # warm: the first call per shape compiles
+            mem.predict(x.scene, k=5, combine="verified", candidates=c)
+        pv = mem.predict(x.scene, k=5, combine="verified", candidates=cands[0])
+        pe = {n: mem.predict(x.scene, k=5, combine="verified", candidates=c)
+              for n, c in zip(extra, cands[1:])}
         secs.append(pv.seconds)
         pm = mem.predict(x.scene, k=5, combine="mean5")
         lh, sh = (np.asarray(a, np.float64) for a in lib_hits(scene_geometry(x.scene, mem.raster)))
         row = {
             "verified": pv.distances[pr[:, 0], pr[:, 1]],
-            "verified-sym": np.minimum(pv.distances[pr[:, 0], pr[:, 1]],
-                                       pv.distances[pr[:, 1], pr[:, 0]]),
+            **{n: q.distances[pr[:, 0], pr[:, 1]] for n, q in pe.items()},
             "mean5": pm.distances[pr[:, 0], pr[:, 1]],
             "top1": mem.combined(pm.top, "top1"),
             "straight": line,

@@ -13,7 +13,6 @@ held-out Spearman median of the predicted distances are logged as training goes.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import time

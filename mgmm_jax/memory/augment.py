@@ -26,8 +26,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mgmm_jax.memory.raster import (RasterConfig, SceneGeom, identity_moves, occupancy,
-                                    point_pixels, pool_image)
+from mgmm_jax.memory.raster import (
+    RasterConfig,
+    SceneGeom,
+    identity_moves,
+    occupancy,
+    point_pixels,
+    pool_image,
+)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -71,18 +71,20 @@ from scipy.spatial import cKDTree
 
 from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import EnvExperiences, cell_pairs, cell_points, parse_cell, shard_path
-from mgmm_jax.planning.roadmap import Roadmap, RoadmapConfig, build_roadmap
+from mgmm_jax.planning.roadmap import Roadmap, RoadmapConfig, RoadmapGuide, build_roadmap
 from mgmm_jax.planning.search import SearchConfig, grouped_search
-from mgmm_jax.planning.solution import MAX_DT, SUBSTEPS, STATE_TOL, path_length, substates
-from mgmm_jax.planning.steer import (SWEEP_FACTOR, SWEEP_SLACK, SteerConfig, pad_goals,
-                                     steer_iteration)
+from mgmm_jax.planning.solution import MAX_DT, STATE_TOL, SUBSTEPS, path_length, substates
+from mgmm_jax.planning.steer import (
+    SWEEP_FACTOR,
+    SWEEP_SLACK,
+    SteerConfig,
+    pad_goals,
+    steer_iteration,
+)
 from mgmm_jax.robots.models import Robot, make_robot
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene, load_scene
-from mgmm_jax.world.sdf import (SdfGrid, certified_valid, certify, pad_pow2, scene_sdf,
-                                sdf_lookup)
-
-from mgmm_jax.planning.roadmap import RoadmapGuide
+from mgmm_jax.world.sdf import SdfGrid, certified_valid, certify, pad_pow2, scene_sdf, sdf_lookup
 
 METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_PREFIX = 0, 1, 2, 3
 METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search",

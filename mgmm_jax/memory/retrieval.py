@@ -7,7 +7,7 @@ the retrieved clusters (`Memory.combine`):
 
 * "top1" or "mean<n>": the length of the nearest cluster, or the mean of the n nearest
   (the seed's published C++ averages the top 5);
-* "verified" (the default of new bundles): the 16 nearest clusters and the straight segment
+* "verified" (the default of new bundles): every cluster of the pair and the straight segment
   are checked against the scene's own occupancy grid (the image the encoder saw, at its
   fine resolution); each costs its length plus 2 m per metre that runs through an obstacle,
   the cheapest is the distance, and the returned paths are ordered by that cost. The
@@ -56,7 +56,10 @@ def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: R
 
 
 CHECK_SPACING = 0.5  # m between the check points of a retrieved path
-VERIFY_CANDIDATES = 16  # nearest clusters per pair that "verified" checks in the scene
+# Clusters per pair that "verified" checks in the scene; None: all of them. On held-out
+# random-4 (100 clusters per pair) the encoder's nearest 16 / 32 ranked pairs at Spearman
+# 0.820 / 0.827, all of them at 0.862 (experiments/memory_quality.py, README).
+VERIFY_CANDIDATES = None
 DETOUR = 2.0  # m of predicted detour per metre of a path that runs through an obstacle
 
 
@@ -124,7 +127,7 @@ class Prediction:
         seconds: wall time of the prediction (raster + encode + retrieve).
     """
 
-    memory: "Memory"
+    memory: Memory
     distances: np.ndarray
     top: np.ndarray
     latent_distance: np.ndarray
@@ -260,12 +263,12 @@ class Memory:
         return self._check
 
     def predict(self, scene: Scene, k: int = 5, combine: str | None = None,
-                rerank: int = 0, candidates: int = VERIFY_CANDIDATES,
+                rerank: int = 0, candidates: int | None = VERIFY_CANDIDATES,
                 detour: float = DETOUR) -> Prediction:
         """Retrieve every pair's k best experiences for a scene (see the module doc).
 
         combine: "top1", "mean<n>" (the seed's: lengths of the nearest clusters), or
-            "verified": the `candidates` nearest clusters of each pair and its straight
+            "verified": the `candidates` nearest clusters (None: all) of each pair and its straight
             segment are checked in the scene's own occupancy grid; each costs its length
             plus `detour` times the length of it that runs through obstacles; the
             predicted distance is the cheapest of a -> b's and b -> a's candidates (a
@@ -281,7 +284,7 @@ class Memory:
         n_c = self.centroids.shape[1]
         kk = min(int(k), n_c)
         if how == "verified":
-            kq = min(max(kk, int(candidates)), n_c)
+            kq = n_c if candidates is None else min(max(kk, int(candidates)), n_c)
         else:
             n_comb = int(how[4:]) if how.startswith("mean") and how[4:].isdigit() else kk
             kq = min(max(kk, n_comb, int(rerank)), n_c)

@@ -18,7 +18,6 @@ transitively), both as triplet labels and in the memory.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import jax
@@ -31,7 +30,7 @@ from scipy.sparse.csgraph import connected_components
 
 from mgmm_jax.memory.augment import AugmentConfig, batch_variants, env_variants
 from mgmm_jax.memory.encoder import EncoderConfig, encode, init_params
-from mgmm_jax.memory.raster import RasterConfig, SceneGeom, rasterize, stack_geometries
+from mgmm_jax.memory.raster import RasterConfig, SceneGeom, stack_geometries
 
 MERGE = 1.0  # m, mean distance under which two experiences' paths are one cluster
 SHAPE_POINTS = 16
