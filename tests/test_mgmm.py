@@ -293,3 +293,22 @@ def test_bench_refuses_a_scene_of_another_cell(memory, tmp_path):
     with open(out, newline="") as fh:
         (row,) = list(csv.DictReader(fh))
     assert row["reason"] == "refused" and "not a point of memory random-4" in row["error"]
+
+
+def test_bench_reads_the_published_mgmm_results():
+    """The bench's published_* columns for mgmm come from Results-MGMM (instance-named)."""
+    import csv
+
+    from mgmm_jax.bench.tasks import PublishedResults
+
+    from conftest import SHARED as root
+
+    path = root / "Results-MGMM" / "MgmmRandomForCar_2.csv"
+    if not path.is_file():
+        pytest.skip(f"published MGMM results not found at {path} (../shared is missing)")
+    with open(path, newline="") as fh:
+        line = next(r for r in csv.DictReader(fh) if r["instance"] == "7")
+    got = PublishedResults(root).fields("mgmm", "car", "random", 2, 7)
+    assert got["published_solved"] == int(float(line["solved"]))
+    assert float(got["published_time"]) == pytest.approx(float(line["total_s"]))
+    assert PublishedResults(root).fields("mgmm", "snake", "random", 2, 7) == {}

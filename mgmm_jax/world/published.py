@@ -211,7 +211,7 @@ if __name__ == "__main__":
 
 # --------------------------------------------------------------------------- published results
 
-RESULT_PLANNERS = {"dromos": "Juve", "sequential-rrt": "RRT"}
+RESULT_PLANNERS = {"dromos": "Juve", "sequential-rrt": "RRT", "mgmm": "Mgmm"}
 
 
 def read_published_results(root, planner: str, family: str, grid: int) -> list[dict]:
@@ -240,12 +240,33 @@ def read_published_results(root, planner: str, family: str, grid: int) -> list[d
     return rows
 
 
+def read_published_mgmm(root, family: str, grid: int) -> dict[int, dict]:
+    """The published MGMM C++ results, `Results-MGMM/Mgmm<Scene>ForCar_<g>.csv`, by instance.
+
+    Keys: status (1 solved, else 0), solve_time (`total_s`: the run without the CNN, which
+    the C++ ran offline), search_time (`solve_s`), map_time (`map_s`), distance (`length`).
+    """
+    import csv
+
+    path = Path(root) / "Results-MGMM" / f"Mgmm{PUBLISHED_NAMES[family]}ForCar_{grid}.csv"
+    out = {}
+    with open(path, newline="") as fh:
+        for r in csv.DictReader(fh):
+            out[int(r["instance"])] = {
+                "status": int(float(r["solved"])), "solve_time": float(r["total_s"]),
+                "search_time": float(r["solve_s"]), "map_time": float(r["map_s"]),
+                "distance": float(r["length"]) if r["length"] not in ("", "nan") else np.nan}
+    return out
+
+
 def published_by_instance(root, planner: str, family: str, grid: int) -> dict[int, dict]:
     """Published result lines keyed by instance index.
 
     Lines are in instance order and failed runs may be missing, so a line is assigned to the
-    next instance (in order) whose start point it names.
+    next instance (in order) whose start point it names. MGMM's results name their instance.
     """
+    if planner == "mgmm":
+        return read_published_mgmm(root, family, grid)
     rows = read_published_results(root, planner, family, grid)
     starts = {}
     folder = Path(root) / "Instances" / f"{PUBLISHED_NAMES[family]}CarNrGrids{grid}"
