@@ -11,8 +11,8 @@ obstacles and stays within `offset` = |rear + w| of the reference point. On the 
 node values are exact distances, such a path keeps to nodes with value > w - h/sqrt(2)
 (1-Lipschitz), 8-connected. If no such node of the start's component lies within
 `offset + h` of a goal square, that goal is unreachable: no planner can reach it. The test
-costs ~3 ms on the 1088 x 1088 grid of a 50 m scene (`scipy.ndimage.label` on 2 x 2
-blocks).
+costs ~3-5 ms on the 1088 x 1088 grid of a 50 m scene (`scipy.ndimage.label` on 2 x 2
+blocks; measured on a loaded 2-core machine, ~16 ms before the blocks).
 """
 
 from __future__ import annotations
