@@ -112,7 +112,9 @@ class PlannerOutput:
 
     Attributes:
         trajectory: (states f[T+1,dx], controls f[T,2], dt f[T]) or None when unsolved.
-        reason: why it is unsolved ("" when solved): "time_limit", "unreachable_goal [..]".
+        reason: why it is unsolved ("" when solved): "time_limit", or the search's own
+            "unreachable_goal [..]" when it is called outside `plan` (which refuses an
+            unreachable goal before planning).
         stats: stage times and counters (see the module doc).
         debug: the planner's tree / roadmap, for pictures.
     """

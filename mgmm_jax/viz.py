@@ -12,7 +12,8 @@ Typical use, with the debug objects of a plan::
                trajectory=sol, tour=viz.tour_paths(debug.get("roadmap"), sol.goal_order, scene))
 
 `plan(..., return_debug=True)` returns `(solution, debug)` where `debug` is a dict (empty
-when `plan` stopped before searching, e.g. at a goal it proved unreachable):
+when `plan` stopped before searching, e.g. at its time limit; an unreachable goal or an
+invalid start is refused with `PlanningError` before any search):
 
 * ``debug["tree"]``: the motion tree, a `mgmm_jax.planning.tree.MotionTree` (for
   SequentialRRT the tree of its last leg). Its first ``tree.size`` rows are live:
