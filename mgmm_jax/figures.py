@@ -730,9 +730,12 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     """`python -m mgmm_jax.figures`: 0 done, 2 bad input (one `error:` line)."""
     ap = parser()
-    args = ap.parse_args(argv)
-    if args.dpi <= 0:
-        ap.error(f"--dpi {args.dpi}: must be positive")
+    try:
+        args = ap.parse_args(argv)
+        if args.dpi <= 0:
+            ap.error(f"--dpi {args.dpi}: must be positive")
+    except SystemExit as exc:  # a usage error (one line, 2) or --help (0): a return code
+        return exc.code if isinstance(exc.code, int) else 2
     try:
         make_figures(args.csv, args.out, args.figures, scenes_dir=args.scenes,
                      bundles=args.memory, dpi=args.dpi,
