@@ -246,3 +246,31 @@ def test_predictions_figure_from_a_memory_bundle(tmp_path, capsys):
     fig = figures.predictions_figure(pairs, dpi=40)
     (ax,) = [a for a in fig.axes if a.get_title()]
     assert "6 of 6 pairs predicted" in ax.get_title()
+
+
+def test_distance_figure_is_mgmm_against_dromos_when_there_are_mgmm_rows(sample_rows):
+    """With MGMM rows the figure draws MGMM and DROMOS only (here: the SequentialRRT rows
+    renamed, the rows are only data to draw)."""
+    rows = [dict(r, planner="mgmm") if r["planner"] == "sequential-rrt" else r
+            for r in sample_rows]
+    stats = figures.group_stats(rows)
+    fig, note = figures.distance_figure(stats, dpi=40)
+    assert note == ""
+    labels = {c.get_label() for ax in fig.axes for c in ax.containers}
+    assert labels == {"MGMM, car", "DROMOS, car", "DROMOS, snake"}
+    maze = next(a for a in fig.axes if a.get_title() == "maze")
+    line = next(c for c in maze.containers if c.get_label() == "MGMM, car").lines[0]
+    assert [float(v) for v in line.get_ydata()] == pytest.approx(
+        [stats[("maze", g, "car", "mgmm")].length for g in (3, 8, 15)])
+    _, note = figures.distance_figure(figures.group_stats(sample_rows), dpi=40)
+    assert note == "no MGMM runs in the CSV: the planners it has"
+
+
+def test_saved_files_are_reproducible(tmp_path, sample_rows):
+    """The same figure saved twice gives the same bytes (no date, fixed SVG ids)."""
+    fig = figures.runtime_figure(figures.group_stats(sample_rows), dpi=40)
+    a = figures.save_figure(fig, tmp_path / "a", "runtime")
+    b = figures.save_figure(fig, tmp_path / "b", "runtime")
+    assert [p.name for p in a] == ["runtime.png", "runtime.svg"]
+    for pa, pb in zip(a, b, strict=True):
+        assert pa.read_bytes() == pb.read_bytes(), pa.name
