@@ -291,6 +291,19 @@ def _err(center, lo, hi) -> tuple[float, float]:
             max(hi - center, 0.0) if hi is not None else 0.0)
 
 
+def _log_y(ax) -> None:
+    """Log y axis with plain tick labels (0.2, 1, 10), not 2x10^-1."""
+    from matplotlib.ticker import LogFormatter
+
+    class Plain(LogFormatter):
+        def __call__(self, x, pos=None):  # matplotlib's choice of labels, printed plainly
+            return f"{x:g}" if super().__call__(x, pos) else ""
+
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(Plain())
+    ax.yaxis.set_minor_formatter(Plain(labelOnlyBase=False))
+
+
 def _goal_ticks(ax, goals) -> None:
     goals = sorted(set(goals))
     ax.set_xticks(goals)
@@ -347,7 +360,7 @@ def runtime_figure(stats: dict[tuple, GroupStats], dpi: int = DEFAULT_DPI):
                         ax.annotate(f"{s.solved_pct:.0f}%", (s.goals, s.trimmed),
                                     textcoords="offset points", xytext=(4, -9), fontsize=6,
                                     color=FAMILY_COLOR.get(fam, "0.3"))
-            ax.set_yscale("log")
+            _log_y(ax)
             ax.grid(True, which="both", axis="y", linewidth=0.3, alpha=0.6)
             _goal_ticks(ax, [s.goals for s in stats.values()])
             if j == 0:
@@ -476,7 +489,7 @@ def published_figure(pstats: dict[tuple, PublishedStats], dpi: int = DEFAULT_DPI
 
         bars(ax_t, (("time", "time_q1", "time_q3"), ("pub_time", "pub_time_q1", "pub_time_q3")))
         bars(ax_l, (("length", None, None), ("pub_length", None, None)))
-        ax_t.set_yscale("log")
+        _log_y(ax_t)
         ax_t.set_ylabel("time (s)")
         ax_t.set_title(f"{name}, car: time (mean without fastest/slowest 25 %, "
                        "same instances; bars: quartiles)", fontsize=9)
