@@ -9,7 +9,10 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_runs(path):
+def test_notebook_runs(path, monkeypatch):
+    # The research notebooks (memory, changing_environment) read this in their first cell
+    # and shrink to seconds of work; quickstart is small as it is.
+    monkeypatch.setenv("MGMM_NOTEBOOK_TINY", "1")
     cells = json.loads(path.read_text())["cells"]
     code = [("".join(c["source"])) for c in cells if c["cell_type"] == "code"]
     assert code, f"{path.name} has no code"
