@@ -58,10 +58,10 @@ FAMILY_COLOR = {"random": "#1f77b4", "curve": "#ff7f0e", "maze": "#2ca02c",
 ROBOT_STYLE = {"car": ("-", "o"), "snake": ("--", "s")}
 PUBLISHED_COLOR = "#7f7f7f"
 PREDICTED_PATH = "#d62728"
-# Columns every figure reads; the published figure also reads PUBLISHED_COLUMNS.
+# Columns every figure reads; the published figure also reads published_solved,
+# published_length and published_time where a file has them (and is skipped where not).
 REQUIRED = ("scene", "family", "goals", "robot", "planner", "seed", "solved", "runtime_s",
             "length", "reason", "warm")
-PUBLISHED_COLUMNS = ("published_solved", "published_length", "published_time")
 DEFAULT_DPI = 150
 _CELL_NAME = re.compile(r"^(random|curve|maze|storage|any)-(\d+)")
 
@@ -81,7 +81,8 @@ class NothingToDraw(FigureError):
 def load_results(paths, log=print) -> list[dict]:
     """The rows of one or more bench results CSVs, read as one.
 
-    A run (scene, robot, planner, seed) found in several files is kept from the last file.
+    A run (scene, robot, planner, seed) found more than once is kept from its last line
+    (of the last file that has it).
     Repairs the bench reader makes (a truncated last line, lines of the wrong width) are
     logged, not fatal.
 
@@ -116,8 +117,7 @@ def load_results(paths, log=print) -> list[dict]:
             replaced += k in by_key
             by_key[k] = r
     if replaced:
-        log(f"{replaced} run{'s' * (replaced > 1)} found in several files: the last file's "
-            "kept")
+        log(f"{replaced} run{'s' * (replaced > 1)} found more than once: the last kept")
     if not by_key:
         raise FigureError(f"{', '.join(map(str, paths))}: no runs (only a header)")
     return list(by_key.values())
@@ -402,6 +402,7 @@ def distance_figure(stats: dict[tuple, GroupStats], dpi: int = DEFAULT_DPI):
     else:
         planners = present
         note = "no MGMM runs in the CSV: the planners it has"
+    drawn = {k: s for k, s in drawn.items() if k[3] in planners}
     families = sorted({k[0] for k in drawn}, key=_family_key)
     robots = sorted({k[2] for k in drawn})
     fig = _new_figure(3.3 * len(families) + 0.4, 3.6, dpi)

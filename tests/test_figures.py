@@ -149,7 +149,7 @@ def test_several_csvs_read_as_one(tmp_path, sample_rows):
     log = []
     rows = figures.load_results([a, b], log=log.append)
     assert len(rows) == len(sample_rows)
-    assert log == ["10 runs found in several files: the last file's kept"]
+    assert log == ["10 runs found more than once: the last kept"]
     assert figures.group_stats(rows) == figures.group_stats(sample_rows)
 
 
