@@ -62,6 +62,11 @@ def main(argv=None) -> int:
         train,
     )
 
+    if argv is None:
+        argv = sys.argv[1:]
+    if argv and argv[0] == "--table":
+        print(table(argv[1:]))
+        return 0
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--shards", required=True)
     p.add_argument("--train", default="0-99")
@@ -208,6 +213,33 @@ def main(argv=None) -> int:
     write_text_atomic(args.out, text + "\n")
     print(text)
     return 0
+
+
+def table(files) -> str:
+    """A markdown table of result files (`python experiments/memory_quality.py --table F...`).
+
+    "verified" is the run that checked every cluster (the default since it measured best).
+    """
+    head = ("| cell | train / eval envs | Spearman verified | straight | straight checked | "
+            "seed mean5 | top1 | reverse truth | regret % median (mean) verified | straight | "
+            "clear top-1 median (all clear) | best of 5 | straight | random | predict ms |")
+    rows = [head, "|" + "---|" * (head.count("|") - 1)]
+    for f in files:
+        d = json.loads(Path(f).read_text())
+        cands = [c for c in str(d.get("candidates", "all")).split(",")]
+        full = "verified" if cands[0] in ("all", "None") else next(
+            (f"verified-c{c}" for c in cands[1:] if c in ("all", "None") or int(c) >= 1000),
+            "verified")
+        sp, rm, rmean = d["spearman"], d["regret_median"], d["regret_mean"]
+        cm, cf = d["clear_median"], d["clear_full"]
+        rows.append(
+            f"| {d['cell']} | {d['train_envs']} / {d['eval_envs']} | {sp[full]:.3f} | "
+            f"{sp['straight']:.3f} | {sp['straight-checked']:.3f} | {sp['mean5']:.3f} | "
+            f"{sp['top1']:.3f} | {sp['reverse-truth']:.3f} | {rm[full]:.2f} ({rmean[full]:.2f}) | "
+            f"{rm['straight']:.2f} ({rmean['straight']:.2f}) | {cm['top1']:.3f} ({cf['top1']:.2f}) | "
+            f"{cm['best5']:.3f} | {cm['straight']:.3f} | {cm['random']:.3f} | "
+            f"{d['predict_ms']['median']:.1f} |")
+    return "\n".join(rows)
 
 
 if __name__ == "__main__":
