@@ -127,7 +127,7 @@ def main(argv=None) -> int:
     for j in range(k_pairs):
         for i, q in enumerate(lib[j]):
             lib_pts[j, i, :len(q)], lib_m[j, i, :len(q)], lib_l[j, i] = q, True, lib_len[j][i]
-    _, _, line_pts, line_m = mem._checks()
+    _, _, line_pts, line_m, _ = mem._checks()
 
     @jax.jit
     def lib_hits(geom):

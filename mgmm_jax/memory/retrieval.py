@@ -105,13 +105,38 @@ def candidate_check(geom, idx, check, cmask, line, lmask, rcfg: RasterConfig):
     return share, hits, _blocked(win, geom, line, lmask, rcfg)
 
 
-def candidate_clearance(geom, idx, check, cmask, rcfg: RasterConfig):
-    """f32[K,k] share of each candidate path's check points that are clear in the scene
-    (see `candidate_check`)."""
-    k = idx.shape[0]
-    line = jnp.zeros((k, 1, 2), jnp.float32)
-    share, _, _ = candidate_check(geom, idx, check, cmask, line, jnp.zeros((k, 1), bool), rcfg)
-    return 1.0 - share
+@functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k", "by_cost"))
+def ranked_kernel(params, geom, centroids, cvalid, lengths, check, cmask, line, lmask, detour,
+                  enc: EncoderConfig, rcfg: RasterConfig, k: int, by_cost: bool):
+    """Retrieval plus the check of the candidates in the scene, in one call.
+
+    The k nearest clusters of each pair (`retrieve_kernel`), ordered by cost (length +
+    detour x blocked length; by_cost) or by clear share (rerank), ties by latent distance.
+
+    Args:
+        lengths: f32[K,C] cluster lengths (0 for padding); detour: f32[] m per blocked m.
+
+    Returns:
+        (idx i32[K,k], latent distance f32[K,k] (inf: padding), clear share f32[K,k]
+        (-1: padding), cost f32[K,k] (inf: padding or not by_cost), i32[K] blocked check
+        points of the straight segments).
+    """
+    idx, dist, _ = retrieve_kernel(params, geom, centroids, cvalid, enc, rcfg, k)
+    share, hits, line_hits = candidate_check(geom, idx, check, cmask, line, lmask, rcfg)
+    real = jnp.isfinite(dist)
+    clear = jnp.where(real, 1.0 - share, -1.0)
+    if by_cost:
+        cost = jnp.where(real, jnp.take_along_axis(lengths, idx, axis=1)
+                         + detour * CHECK_SPACING * hits, jnp.inf)
+        order = jnp.lexsort((dist, cost), axis=-1)
+    else:
+        cost = jnp.full(dist.shape, jnp.inf)
+        order = jnp.lexsort((dist, -jnp.round(clear, 2)), axis=-1)
+
+    def take(a):
+        return jnp.take_along_axis(a, order, axis=1)
+
+    return take(idx), take(dist), take(clear), take(cost), line_hits
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,8 +264,9 @@ class Memory:
                         "(top1, mean<n> or verified)")
 
     def _checks(self):
-        """(f32[K,C,L,2], bool[K,C,L], f32[K,M,2], bool[K,M]) the check points, every
-        `CHECK_SPACING` m, of every cluster path and of every pair's straight segment."""
+        """(f32[K,C,L,2], bool[K,C,L], f32[K,M,2], bool[K,M], f32[K,C]) the check points,
+        every `CHECK_SPACING` m, of every cluster path and of every pair's straight segment,
+        and the cluster lengths (0 for padding), on the device."""
         if getattr(self, "_check", None) is None:
             from mgmm_jax.memory.training import resample
 
@@ -258,8 +284,9 @@ class Memory:
             pts, m = padded(res)
             pr = self.pairs
             line, lm = padded([resample(self.points[[a, b]], CHECK_SPACING) for a, b in pr])
+            lens = np.nan_to_num(np.asarray(self.lengths, np.float32), nan=0.0)
             self._check = jax.device_put((pts.reshape(k, c, -1, 2), m.reshape(k, c, -1),
-                                          line, lm))
+                                          line, lm, lens))
         return self._check
 
     def predict(self, scene: Scene, k: int = 5, combine: str | None = None,
@@ -290,32 +317,23 @@ class Memory:
             kq = min(max(kk, n_comb, int(rerank)), n_c)
         geom = scene_geometry(scene, self.raster)
         params, cents, cvalid = self._dev()
-        idx, dist, _ = retrieve_kernel(params, geom, cents, cvalid, self.encoder, self.raster, kq)
         clear = None
         if how == "verified" or rerank:
-            check, cmask, line, lmask = self._checks()
-            share, hits, line_hits = candidate_check(geom, idx, check, cmask, line, lmask,
-                                                     self.raster)
-            clear = jnp.where(jnp.isfinite(dist), 1.0 - share, -1.0)  # padding last
-            if how == "verified":
-                lens = jnp.take_along_axis(jnp.asarray(np.nan_to_num(self.lengths, nan=0.0)),
-                                           idx, axis=1)
-                cost = jnp.where(jnp.isfinite(dist), lens + detour * CHECK_SPACING * hits,
-                                 jnp.inf)
-                order = jnp.lexsort((dist, cost), axis=-1)
-            else:
-                order = jnp.lexsort((dist, -jnp.round(clear, 2)), axis=-1)
-            idx = jnp.take_along_axis(idx, order, axis=1)
-            dist = jnp.take_along_axis(dist, order, axis=1)
-            clear = jnp.take_along_axis(clear, order, axis=1)
+            check, cmask, line, lmask, lens = self._checks()
+            out = ranked_kernel(params, geom, cents, cvalid, lens, check, cmask, line, lmask,
+                                np.float32(detour), self.encoder, self.raster, kq,
+                                how == "verified")
+            idx, dist, clear, cost, line_hits = (np.asarray(x) for x in out)
+        else:
+            idx, dist, _ = retrieve_kernel(params, geom, cents, cvalid, self.encoder,
+                                           self.raster, kq)
         idx, dist = np.asarray(idx).astype(np.int64), np.asarray(dist, np.float64)
         idx = np.where(np.isfinite(dist), idx, -1)
         if how == "verified":
-            cost = np.take_along_axis(np.asarray(cost, np.float64), np.asarray(order), axis=1)
             straight = (np.linalg.norm(self.points[self.pairs[:, 1]]
                                        - self.points[self.pairs[:, 0]], axis=1)
-                        + detour * CHECK_SPACING * np.asarray(line_hits, np.float64))
-            flat = np.minimum(cost[:, 0], straight)
+                        + detour * CHECK_SPACING * line_hits.astype(np.float64))
+            flat = np.minimum(cost[:, 0].astype(np.float64), straight)
         else:
             flat = self.combined(idx, combine)
         p = len(self.points)
