@@ -79,9 +79,12 @@ def main(argv=None) -> int:
     p.add_argument("--candidates", default="all",
                    help="clusters 'verified' checks (all, or a number); a comma list adds a "
                         "'verified-c<N>' row per further value")
+    p.add_argument("--detour", type=float, default=None,
+                   help="m of detour per blocked m for 'verified' (default: the retrieval's)")
     p.add_argument("--bundle", help="write the trained memory here (and reuse it if present)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
+    detour = DETOUR if args.detour is None else args.detour
 
     def load(ids):
         out = [EnvExperiences.load(shard_path(args.shards, i)) for i in ids]
@@ -148,9 +151,9 @@ def main(argv=None) -> int:
         t = np.where(x.ok, x.length, np.nan)
         truth.append(t)
         for c in cands:  # warm: the first call per shape compiles
-            mem.predict(x.scene, k=5, combine="verified", candidates=c)
-        pv = mem.predict(x.scene, k=5, combine="verified", candidates=cands[0])
-        pe = {n: mem.predict(x.scene, k=5, combine="verified", candidates=c)
+            mem.predict(x.scene, k=5, combine="verified", candidates=c, detour=detour)
+        pv = mem.predict(x.scene, k=5, combine="verified", candidates=cands[0], detour=detour)
+        pe = {n: mem.predict(x.scene, k=5, combine="verified", candidates=c, detour=detour)
               for n, c in zip(extra, cands[1:])}
         secs.append(pv.seconds)
         pm = mem.predict(x.scene, k=5, combine="mean5")
@@ -161,9 +164,9 @@ def main(argv=None) -> int:
             "mean5": pm.distances[pr[:, 0], pr[:, 1]],
             "top1": mem.combined(pm.top, "top1"),
             "straight": line,
-            "straight-checked": line + DETOUR * CHECK_SPACING * sh,
-            "library-checked": np.minimum((lib_l + DETOUR * CHECK_SPACING * lh).min(1),
-                                          line + DETOUR * CHECK_SPACING * sh),
+            "straight-checked": line + detour * CHECK_SPACING * sh,
+            "library-checked": np.minimum((lib_l + detour * CHECK_SPACING * lh).min(1),
+                                          line + detour * CHECK_SPACING * sh),
             "reverse-truth": t[rev],
         }
         for n in names:
@@ -200,7 +203,7 @@ def main(argv=None) -> int:
     out = {
         "cell": cell, "train": args.train, "eval": args.eval, "train_envs": len(tr),
         "eval_envs": len(ev), "steps": args.steps, "merge": args.merge,
-        "candidates": args.candidates, "train_seconds": t_train,
+        "candidates": args.candidates, "detour": detour, "train_seconds": t_train,
         "clusters_per_pair": float(mem.cvalid.sum(1).mean()),
         "spearman": {n: spearman_median(np.stack(v), truth) for n, v in pred.items()},
         "regret_median": {n: float(np.median(v)) for n, v in regrets.items() if v},

@@ -223,3 +223,20 @@ def test_rerank_orders_candidates_by_their_clearance(mem_and_file):
         assert pr and pp  # never an empty answer, even with fewer clusters than rerank
         better += clear_share(scene, pr[0], sdf=sdf) >= clear_share(scene, pp[0], sdf=sdf) - 0.05
     assert better >= 0.75 * len(loaded.pairs)
+
+
+def test_pruned_memory_keeps_the_first_clusters_and_round_trips(mem_and_file, tmp_path):
+    _, exps, path = mem_and_file
+    mem = load_memory(path)
+    n = max(mem.centroids.shape[1] // 2, 1)
+    small = mem.pruned(n)
+    assert small.centroids.shape[1] == n and small.meta["pruned_to"] == n
+    for k in range(mem.n_pairs):
+        for c in range(n):
+            np.testing.assert_array_equal(small.path(k, c), mem.path(k, c))
+    back = load_memory(save_memory(small, tmp_path / "small.npz"))
+    np.testing.assert_array_equal(back.cvalid, mem.cvalid[:, :n])
+    pred = back.predict(exps[0].scene)
+    assert np.all(np.isfinite(pred.distances)) and np.all(pred.top < n)
+    with pytest.raises(MgmmError):
+        mem.pruned(0)

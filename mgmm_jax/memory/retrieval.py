@@ -214,6 +214,22 @@ class Memory:
     def pairs(self) -> np.ndarray:
         return cell_pairs(len(self.points))
 
+    def pruned(self, max_clusters: int) -> Memory:
+        """This memory with at most `max_clusters` clusters per pair (the first ones: with
+        one cluster per experience, those of the first training environments). The
+        parameters are kept; only the library of paths shrinks (a bundle's size budget)."""
+        if max_clusters < 1:
+            raise MgmmError(f"memory {self.cell}: max_clusters must be >= 1, got {max_clusters}")
+        n = min(int(max_clusters), self.centroids.shape[1])
+        k = self.n_pairs
+        flat = [self.path(i, j) for i in range(k) for j in range(n)]
+        off = np.concatenate([[0], np.cumsum([len(q) for q in flat])]).astype(np.int64)
+        xy = np.concatenate([q.reshape(-1, 2) for q in flat]).astype(np.float32)
+        meta = dict(self.meta, pruned_to=n)
+        return dataclasses.replace(self, centroids=self.centroids[:, :n], cvalid=self.cvalid[:, :n],
+                                   lengths=self.lengths[:, :n], path_offsets=off, path_xy=xy,
+                                   meta=meta)
+
     def path(self, k: int, c: int) -> np.ndarray:
         n = self.centroids.shape[1]
         i = k * n + c
