@@ -52,7 +52,7 @@ def main(argv=None) -> int:
         straight_distances,
         tour_regret,
     )
-    from mgmm_jax.memory.retrieval import CHECK_SPACING, DETOUR, build_memory
+    from mgmm_jax.memory.retrieval import CHECK_SPACING, build_memory
     from mgmm_jax.memory.training import (
         TrainConfig,
         centroids,
@@ -80,11 +80,14 @@ def main(argv=None) -> int:
                    help="clusters 'verified' checks (all, or a number); a comma list adds a "
                         "'verified-c<N>' row per further value")
     p.add_argument("--detour", type=float, default=None,
-                   help="m of detour per blocked m for 'verified' (default: the retrieval's)")
+                   help="m of detour per blocked m for 'verified' (default: the memory's)")
+    p.add_argument("--window", type=int, default=1,
+                   help="fine pixels around a check point that must be free (default 1)")
     p.add_argument("--bundle", help="write the trained memory here (and reuse it if present)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
-    detour = DETOUR if args.detour is None else args.detour
+    detour = args.detour  # None: the memory's own (chosen on its training environments)
+    window = args.window
 
     def load(ids):
         out = [EnvExperiences.load(shard_path(args.shards, i)) for i in ids]
@@ -108,6 +111,10 @@ def main(argv=None) -> int:
                            meta={"experiences": len(tr), "steps": args.steps,
                                  "train_seconds": round(res.seconds, 1),
                                  "shards": str(args.shards), "train": args.train})
+        if args.merge == 0 and len(tr) >= 10:  # as `python -m mgmm_jax.train` does
+            from mgmm_jax.memory.retrieval import choose_detour
+
+            mem.detour = choose_detour(mem, tr, len(tr) - max(len(tr) // 5, 3))
         t_train = time.perf_counter() - t0
         if args.bundle:
             save_memory(mem, args.bundle)
@@ -131,10 +138,11 @@ def main(argv=None) -> int:
         for i, q in enumerate(lib[j]):
             lib_pts[j, i, :len(q)], lib_m[j, i, :len(q)], lib_l[j, i] = q, True, lib_len[j][i]
     _, _, line_pts, line_m, _ = mem._checks()
+    detour = mem.detour if detour is None else detour
 
     @jax.jit
     def lib_hits(geom):
-        win = _scene_window(geom, mem.raster)
+        win = _scene_window(geom, mem.raster, window)
         return (_blocked(win, geom, lib_pts, lib_m, mem.raster),
                 _blocked(win, geom, line_pts, line_m, mem.raster))
 
@@ -151,9 +159,12 @@ def main(argv=None) -> int:
         t = np.where(x.ok, x.length, np.nan)
         truth.append(t)
         for c in cands:  # warm: the first call per shape compiles
-            mem.predict(x.scene, k=5, combine="verified", candidates=c, detour=detour)
-        pv = mem.predict(x.scene, k=5, combine="verified", candidates=cands[0], detour=detour)
-        pe = {n: mem.predict(x.scene, k=5, combine="verified", candidates=c, detour=detour)
+            mem.predict(x.scene, k=5, combine="verified", candidates=c, detour=detour,
+                        window=window)
+        pv = mem.predict(x.scene, k=5, combine="verified", candidates=cands[0], detour=detour,
+                          window=window)
+        pe = {n: mem.predict(x.scene, k=5, combine="verified", candidates=c, detour=detour,
+                        window=window)
               for n, c in zip(extra, cands[1:])}
         secs.append(pv.seconds)
         pm = mem.predict(x.scene, k=5, combine="mean5")
@@ -203,7 +214,7 @@ def main(argv=None) -> int:
     out = {
         "cell": cell, "train": args.train, "eval": args.eval, "train_envs": len(tr),
         "eval_envs": len(ev), "steps": args.steps, "merge": args.merge,
-        "candidates": args.candidates, "detour": detour, "train_seconds": t_train,
+        "candidates": args.candidates, "detour": detour, "window": window, "train_seconds": t_train,
         "clusters_per_pair": float(mem.cvalid.sum(1).mean()),
         "spearman": {n: spearman_median(np.stack(v), truth) for n, v in pred.items()},
         "regret_median": {n: float(np.median(v)) for n, v in regrets.items() if v},

@@ -240,3 +240,31 @@ def test_pruned_memory_keeps_the_first_clusters_and_round_trips(mem_and_file, tm
     assert np.all(np.isfinite(pred.distances)) and np.all(pred.top < n)
     with pytest.raises(MgmmError):
         mem.pruned(0)
+
+
+def test_choose_detour_scores_left_out_training_environments(mem_and_file, tmp_path):
+    from mgmm_jax.memory.metrics import spearman_median
+    from mgmm_jax.memory.retrieval import DETOURS, choose_detour
+
+    _, exps, path = mem_and_file
+    mem = load_memory(path)
+    n_lib = len(exps) - 3
+    got = choose_detour(mem, exps, n_lib)
+    assert got in DETOURS
+    # The chosen detour scores at least as well as every other one on those environments,
+    # against a library without their own experiences.
+    n_ok = np.sum([x.ok for x in exps[:n_lib]], axis=0)
+    import dataclasses
+
+    lib = dataclasses.replace(mem, cvalid=mem.cvalid & (np.arange(mem.cvalid.shape[1]) < n_ok[:, None]))
+    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps[n_lib:]])
+    pr = mem.pairs
+
+    def score(d):
+        return spearman_median(np.stack([lib.predict(x.scene, detour=d).distances[pr[:, 0], pr[:, 1]]
+                                         for x in exps[n_lib:]]), truth)
+
+    assert all(score(got) >= score(d) - 1e-12 for d in DETOURS)
+    assert choose_detour(mem, exps, 1) == mem.detour  # too few environments: unchanged
+    mem.detour = got
+    assert load_memory(save_memory(mem, tmp_path / "d.npz")).detour == got

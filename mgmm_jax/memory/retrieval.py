@@ -61,16 +61,17 @@ CHECK_SPACING = 0.5  # m between the check points of a retrieved path
 # 0.820 / 0.827, all of them at 0.862 (experiments/memory_quality.py, README).
 VERIFY_CANDIDATES = None
 DETOUR = 2.0  # m of predicted detour per metre of a path that runs through an obstacle
+CHECK_WINDOW = 1  # fine pixels around a check point that must hold no obstacle sample
 
 
-def _scene_window(geom, rcfg: RasterConfig):
-    """bool[F,F]: fine pixels with an obstacle sample in their 3 x 3 neighbourhood."""
+def _scene_window(geom, rcfg: RasterConfig, window: int = 1):
+    """bool[F,F]: fine pixels with an obstacle sample within `window` pixels (Chebyshev)."""
     from mgmm_jax.memory.augment import windows
     from mgmm_jax.memory.raster import fine_occupancy, identity_moves
 
     rot, shift = identity_moves(geom)
     occ = fine_occupancy(geom, rot, shift, rcfg.fine)
-    return windows(occ[None], 1)[1, 0]
+    return windows(occ[None], window)[window, 0]
 
 
 def _blocked(win, geom, pts, mask, rcfg: RasterConfig):
@@ -81,8 +82,8 @@ def _blocked(win, geom, pts, mask, rcfg: RasterConfig):
     return jnp.sum(win[ij[..., 1], ij[..., 0]] & mask, axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("rcfg",))
-def candidate_check(geom, idx, check, cmask, line, lmask, rcfg: RasterConfig):
+@functools.partial(jax.jit, static_argnames=("rcfg", "window"))
+def candidate_check(geom, idx, check, cmask, line, lmask, rcfg: RasterConfig, window: int = 1):
     """How much of each candidate path runs through the scene's own obstacles.
 
     A check point is blocked when an obstacle sample lies in its 3 x 3 fine-pixel window
@@ -97,7 +98,7 @@ def candidate_check(geom, idx, check, cmask, line, lmask, rcfg: RasterConfig):
         (f32[K,k] blocked share of each candidate's check points, i32[K,k] their blocked
         count, i32[K] blocked count of the straight segment).
     """
-    win = _scene_window(geom, rcfg)
+    win = _scene_window(geom, rcfg, window)
     pts = jnp.take_along_axis(check, idx[:, :, None, None], axis=1)  # K,k,L,2
     m = jnp.take_along_axis(cmask, idx[:, :, None], axis=1)
     hits = _blocked(win, geom, pts, m, rcfg)
@@ -105,9 +106,10 @@ def candidate_check(geom, idx, check, cmask, line, lmask, rcfg: RasterConfig):
     return share, hits, _blocked(win, geom, line, lmask, rcfg)
 
 
-@functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k", "by_cost"))
+@functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k", "by_cost", "window"))
 def ranked_kernel(params, geom, centroids, cvalid, lengths, check, cmask, line, lmask, detour,
-                  enc: EncoderConfig, rcfg: RasterConfig, k: int, by_cost: bool):
+                  enc: EncoderConfig, rcfg: RasterConfig, k: int, by_cost: bool,
+                  window: int = 1):
     """Retrieval plus the check of the candidates in the scene, in one call.
 
     The k nearest clusters of each pair (`retrieve_kernel`), ordered by cost (length +
@@ -122,7 +124,7 @@ def ranked_kernel(params, geom, centroids, cvalid, lengths, check, cmask, line, 
         points of the straight segments).
     """
     idx, dist, _ = retrieve_kernel(params, geom, centroids, cvalid, enc, rcfg, k)
-    share, hits, line_hits = candidate_check(geom, idx, check, cmask, line, lmask, rcfg)
+    share, hits, line_hits = candidate_check(geom, idx, check, cmask, line, lmask, rcfg, window)
     real = jnp.isfinite(dist)
     clear = jnp.where(real, 1.0 - share, -1.0)
     if by_cost:
@@ -181,6 +183,8 @@ class Memory:
         path_offsets: i64[K*C+1]; path_xy: f32[N,2]: cluster c of pair k's path is
             path_xy[path_offsets[k*C+c]:path_offsets[k*C+c+1]].
         combine: how `predict` makes the distances ("verified", "top1" or "mean<n>").
+        detour: "verified"'s m of detour per blocked m (chosen on training environments,
+            `choose_detour`).
         meta: free information (training settings, versions, timings).
     """
 
@@ -196,6 +200,7 @@ class Memory:
     path_offsets: np.ndarray
     path_xy: np.ndarray
     combine: str = "verified"
+    detour: float = DETOUR
     meta: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
@@ -307,13 +312,14 @@ class Memory:
 
     def predict(self, scene: Scene, k: int = 5, combine: str | None = None,
                 rerank: int = 0, candidates: int | None = VERIFY_CANDIDATES,
-                detour: float = DETOUR) -> Prediction:
+                detour: float | None = None, window: int = CHECK_WINDOW) -> Prediction:
         """Retrieve every pair's k best experiences for a scene (see the module doc).
 
         combine: "top1", "mean<n>" (the seed's: lengths of the nearest clusters), or
             "verified": the `candidates` nearest clusters (None: all) of each pair and its straight
             segment are checked in the scene's own occupancy grid; each costs its length
-            plus `detour` times the length of it that runs through obstacles; the
+            plus `detour` (default: the memory's) times the length of it that runs through
+            obstacles; the
             predicted distance is the cheapest of a -> b's and b -> a's candidates (a
             reversed path is the same geometry), and the paths are ordered by that cost.
         rerank: with "top1"/"mean<n>", if > k, take that many nearest clusters and order
@@ -321,6 +327,7 @@ class Memory:
         """
         t0 = time.perf_counter()
         self.match(scene)
+        detour = self.detour if detour is None else float(detour)
         if k < 1:
             raise MgmmError(f"memory {self.cell}: k must be >= 1, got {k}")
         how = combine or self.combine
@@ -338,7 +345,7 @@ class Memory:
             check, cmask, line, lmask, lens = self._checks()
             out = ranked_kernel(params, geom, cents, cvalid, lens, check, cmask, line, lmask,
                                 np.float32(detour), self.encoder, self.raster, kq,
-                                how == "verified")
+                                how == "verified", int(window))
             idx, dist, clear, cost, line_hits = (np.asarray(x) for x in out)
         else:
             idx, dist, _ = retrieve_kernel(params, geom, cents, cvalid, self.encoder,
@@ -368,6 +375,38 @@ class Memory:
 
 
 # --------------------------------------------------------------------------- building
+
+DETOURS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+
+
+def choose_detour(mem: Memory, exps, n_library: int, detours=DETOURS, log=None) -> float:
+    """The "verified" detour that ranks pairs best on training environments left out of the
+    library: `exps[n_library:]` are scored against a copy of `mem` whose clusters are only
+    those of `exps[:n_library]` (with one cluster per experience, cluster c of a pair is its
+    c-th environment with an experience), by the Spearman median of `metrics`.
+
+    Returns the best detour (ties: the smaller); `mem.detour` when too few environments.
+    """
+    from mgmm_jax.memory.metrics import spearman_median
+
+    tune = [x for x in exps[n_library:] if x.ok.any()]
+    if n_library < 2 or len(tune) < 3:
+        return mem.detour
+    n_ok = np.sum([x.ok for x in exps[:n_library]], axis=0)  # per pair
+    cvalid = mem.cvalid & (np.arange(mem.cvalid.shape[1])[None, :] < n_ok[:, None])
+    lib = dataclasses.replace(mem, cvalid=cvalid)
+    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in tune])
+    pr = mem.pairs
+    scores = {}
+    for d in detours:
+        pred = [lib.predict(x.scene, combine="verified", detour=d).distances[pr[:, 0], pr[:, 1]]
+                for x in tune]
+        scores[d] = spearman_median(np.stack(pred), truth)
+    best = max(detours, key=lambda d: (scores[d], -d))
+    if log:
+        log(f"detour: {best} (Spearman on {len(tune)} training environments left out of the "
+            "library: " + ", ".join(f"{d:g}: {v:.3f}" for d, v in scores.items()) + ")")
+    return float(best)
 
 
 def simplify(xy: np.ndarray, tol: float = 0.05) -> np.ndarray:

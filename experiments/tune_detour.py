@@ -1,0 +1,39 @@
+"""Choose a memory bundle's "verified" detour on its own training environments and rewrite
+the bundle (for bundles made before `python -m mgmm_jax.train` chose it itself).
+
+    python experiments/tune_detour.py BUNDLE --shards DIR --train 0-99
+
+DIR holds the experience shards the memory was trained on (shard i = environment i); the
+last 20 % of --train are scored against a library of the others (`choose_detour`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    from mgmm_jax.memory.bundle import load_memory, save_memory
+    from mgmm_jax.memory.dataset import EnvExperiences, shard_path
+    from mgmm_jax.memory.retrieval import choose_detour
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("bundle")
+    p.add_argument("--shards", required=True)
+    p.add_argument("--train", default="0-99")
+    args = p.parse_args(argv)
+    lo, _, hi = args.train.partition("-")
+    exps = [EnvExperiences.load(shard_path(args.shards, i)) for i in range(int(lo), int(hi) + 1)]
+    exps = [x for x in exps if x.ok.any()]
+    mem = load_memory(args.bundle)
+    n_lib = len(exps) - max(len(exps) // 5, 3)
+    mem.detour = choose_detour(mem, exps, n_lib, log=print)
+    mem.meta["detour_tuned_on"] = f"training environments {n_lib}-{len(exps) - 1}"
+    save_memory(mem, args.bundle)
+    print(f"{args.bundle}: detour {mem.detour:g}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
