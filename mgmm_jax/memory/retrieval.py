@@ -40,6 +40,14 @@ def pair_index(a: int, b: int, n_points: int) -> int:
     return a * (n_points - 1) + (b if b < a else b - 1)
 
 
+def _latent_distances(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: RasterConfig):
+    """(f32[K,C] latent distance of the scene to every cluster (inf: padding), f32[K,D])."""
+    img = rasterize(geom, rcfg)
+    lat = encode(params, img[None], enc)[:, 0]
+    d = jnp.sqrt(jnp.sum((centroids - lat[:, None, :]) ** 2, axis=-1))
+    return jnp.where(cvalid, d, jnp.inf), lat
+
+
 @functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k"))
 def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: RasterConfig,
                     k: int):
@@ -47,10 +55,7 @@ def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: R
 
     centroids f32[K,C,D]; cvalid bool[K,C].
     """
-    img = rasterize(geom, rcfg)
-    lat = encode(params, img[None], enc)[:, 0]
-    d = jnp.sqrt(jnp.sum((centroids - lat[:, None, :]) ** 2, axis=-1))
-    d = jnp.where(cvalid, d, jnp.inf)
+    d, lat = _latent_distances(params, geom, centroids, cvalid, enc, rcfg)
     neg, idx = jax.lax.top_k(-d, k)
     return idx, -neg, lat
 
@@ -82,63 +87,69 @@ def _blocked(win, geom, pts, mask, rcfg: RasterConfig):
     return jnp.sum(win[ij[..., 1], ij[..., 0]] & mask, axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("rcfg", "window"))
-def candidate_check(geom, idx, check, cmask, line, lmask, rcfg: RasterConfig, window: int = 1):
-    """How much of each candidate path runs through the scene's own obstacles.
+def _cluster_hits(geom, pts, owner, n_pairs: int, n_c: int, rcfg: RasterConfig,
+                  window: int):
+    """(i32[K,C] blocked check points of every cluster, the scene's window grid)."""
+    from mgmm_jax.memory.augment import path_pixels
 
-    A check point is blocked when an obstacle sample lies in its 3 x 3 fine-pixel window
-    (~0.35-0.7 m on the 144-pixel grid: about the car's half-width).
-
-    Args:
-        idx: i32[K,k] candidate clusters per pair.
-        check: f32[K,C,L,2], cmask: bool[K,C,L] every cluster's check points.
-        line: f32[K,M,2], lmask: bool[K,M] each pair's straight segment's check points.
-
-    Returns:
-        (f32[K,k] blocked share of each candidate's check points, i32[K,k] their blocked
-        count, i32[K] blocked count of the straight segment).
-    """
     win = _scene_window(geom, rcfg, window)
-    pts = jnp.take_along_axis(check, idx[:, :, None, None], axis=1)  # K,k,L,2
-    m = jnp.take_along_axis(cmask, idx[:, :, None], axis=1)
-    hits = _blocked(win, geom, pts, m, rcfg)
-    share = hits / jnp.maximum(jnp.sum(m, -1), 1)
-    return share, hits, _blocked(win, geom, line, lmask, rcfg)
+    ij = path_pixels(pts, geom, rcfg.fine)
+    hit = win[ij[:, 1], ij[:, 0]].astype(jnp.int32)
+    # Sorted segment ids: 0.5 ms for 370k points on XLA:CPU, where cumsum took 7.6 ms.
+    per = jax.ops.segment_sum(hit, owner, num_segments=n_pairs * n_c + 1,
+                              indices_are_sorted=True)
+    return per[:-1].reshape(n_pairs, n_c), win
 
 
-@functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k", "by_cost", "window"))
-def ranked_kernel(params, geom, centroids, cvalid, lengths, check, cmask, line, lmask, detour,
-                  enc: EncoderConfig, rcfg: RasterConfig, k: int, by_cost: bool,
-                  window: int = 1):
+@functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k", "out", "by_cost", "window"))
+def ranked_kernel(params, geom, centroids, cvalid, lengths, pts, owner, counts, line, lmask,
+                  detour, enc: EncoderConfig, rcfg: RasterConfig, k: int, out: int,
+                  by_cost: bool, window: int = 1):
     """Retrieval plus the check of the candidates in the scene, in one call.
 
-    The k nearest clusters of each pair (`retrieve_kernel`), ordered by cost (length +
-    detour x blocked length; by_cost) or by clear share (rerank), ties by latent distance.
+    Each pair's k nearest clusters in latent space are the candidates (k = C: all of them).
+    Every cluster's check points are looked up in one flat array (no padding of short paths
+    to the longest: a 16-point cell's paths are 3-120 m) on the scene's own occupancy grid:
+    a point is blocked when an obstacle sample lies within `window` fine pixels (window 1:
+    a 3 x 3 window, ~0.35-0.7 m on the 144-pixel grid, about the car's half-width). The
+    `out` best candidates are returned, by cost (length + detour x blocked length, ties by
+    latent distance; by_cost) or by clear share (then latent distance).
 
     Args:
         lengths: f32[K,C] cluster lengths (0 for padding); detour: f32[] m per blocked m.
+        pts: f32[N,2] the check points of every cluster, cluster after cluster (padding
+            last); owner: i32[N] their cluster k * C + c (sorted; K * C for padding);
+            counts: f32[K,C] check points per cluster.
+        line: f32[K,M,2], lmask: bool[K,M] each pair's straight segment's check points.
 
     Returns:
-        (idx i32[K,k], latent distance f32[K,k] (inf: padding), clear share f32[K,k]
-        (-1: padding), cost f32[K,k] (inf: padding or not by_cost), i32[K] blocked check
+        (idx i32[K,out], latent distance f32[K,out] (inf: padding), clear share f32[K,out]
+        (-1: padding), cost f32[K,out] (inf: padding or not by_cost), i32[K] blocked check
         points of the straight segments).
     """
-    idx, dist, _ = retrieve_kernel(params, geom, centroids, cvalid, enc, rcfg, k)
-    share, hits, line_hits = candidate_check(geom, idx, check, cmask, line, lmask, rcfg, window)
-    real = jnp.isfinite(dist)
-    clear = jnp.where(real, 1.0 - share, -1.0)
-    if by_cost:
-        cost = jnp.where(real, jnp.take_along_axis(lengths, idx, axis=1)
-                         + detour * CHECK_SPACING * hits, jnp.inf)
-        order = jnp.lexsort((dist, cost), axis=-1)
+    n_pairs, n_c = counts.shape
+    d, _ = _latent_distances(params, geom, centroids, cvalid, enc, rcfg)
+    if k < n_c:  # only the k nearest are candidates
+        kth = -jax.lax.top_k(-d, k)[0][:, -1:]
+        d_cand = jnp.where(d <= kth, d, jnp.inf)
     else:
-        cost = jnp.full(dist.shape, jnp.inf)
-        order = jnp.lexsort((dist, -jnp.round(clear, 2)), axis=-1)
+        d_cand = d
+    hits, win = _cluster_hits(geom, pts, owner, n_pairs, n_c, rcfg, window)
+    real = jnp.isfinite(d_cand)
+    clear = jnp.where(real, 1.0 - hits / jnp.maximum(counts, 1.0), -1.0)
+    if by_cost:
+        cost = jnp.where(real, lengths + detour * CHECK_SPACING * hits, jnp.inf)
+        # Latent distances are O(1); 1e-4 of one only breaks ties of equal cost.
+        key = cost + 1e-4 * jnp.where(real, d_cand, 0.0)
+    else:
+        cost = jnp.full(d.shape, jnp.inf)
+        key = jnp.where(real, -jnp.round(clear, 2) * 1e3 + jnp.minimum(d_cand, 1e2), jnp.inf)
+    _, idx = jax.lax.top_k(-key, out)
 
     def take(a):
-        return jnp.take_along_axis(a, order, axis=1)
+        return jnp.take_along_axis(a, idx, axis=1)
 
-    return take(idx), take(dist), take(clear), take(cost), line_hits
+    return idx, take(d_cand), take(clear), take(cost), _blocked(win, geom, line, lmask, rcfg)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -285,29 +296,32 @@ class Memory:
                         "(top1, mean<n> or verified)")
 
     def _checks(self):
-        """(f32[K,C,L,2], bool[K,C,L], f32[K,M,2], bool[K,M], f32[K,C]) the check points,
-        every `CHECK_SPACING` m, of every cluster path and of every pair's straight segment,
-        and the cluster lengths (0 for padding), on the device."""
+        """The check points, every `CHECK_SPACING` m, of every cluster path (flat: f32[N,2],
+        their cluster i32[N], sorted, K * C for padding; counts f32[K,C]) and of every pair's
+        straight segment (f32[K,M,2], bool[K,M]), and the cluster lengths f32[K,C] (0 for
+        padding), on the device."""
         if getattr(self, "_check", None) is None:
             from mgmm_jax.memory.training import resample
-
-            def padded(polys):
-                n = max(64, -(-max(len(r) for r in polys) // 64) * 64)
-                pts = np.zeros((len(polys), n, 2), np.float32)
-                m = np.zeros((len(polys), n), bool)
-                for i, r in enumerate(polys):
-                    pts[i, :len(r)], m[i, :len(r)] = r, True
-                return pts, m
 
             k, c = self.cvalid.shape
             res = [resample(self.path(i, j), CHECK_SPACING) if self.cvalid[i, j]
                    else np.zeros((0, 2)) for i in range(k) for j in range(c)]
-            pts, m = padded(res)
+            counts = np.array([len(r) for r in res], np.float32).reshape(k, c)
+            m = int(counts.sum())
+            pts = np.zeros((max(-(-m // 8192), 1) * 8192, 2), np.float32)
+            if m:
+                pts[:m] = np.concatenate([r for r in res if len(r)])
+            owner = np.full(len(pts), k * c, np.int32)
+            owner[:m] = np.repeat(np.arange(k * c), counts.reshape(-1).astype(np.int64))
             pr = self.pairs
-            line, lm = padded([resample(self.points[[a, b]], CHECK_SPACING) for a, b in pr])
+            lines = [resample(self.points[[a, b]], CHECK_SPACING) for a, b in pr]
+            n_l = max(64, -(-max(len(r) for r in lines) // 64) * 64)
+            line = np.zeros((k, n_l, 2), np.float32)
+            lm = np.zeros((k, n_l), bool)
+            for i, r in enumerate(lines):
+                line[i, :len(r)], lm[i, :len(r)] = r, True
             lens = np.nan_to_num(np.asarray(self.lengths, np.float32), nan=0.0)
-            self._check = jax.device_put((pts.reshape(k, c, -1, 2), m.reshape(k, c, -1),
-                                          line, lm, lens))
+            self._check = jax.device_put((pts, owner, counts, line, lm, lens))
         return self._check
 
     def predict(self, scene: Scene, k: int = 5, combine: str | None = None,
@@ -342,9 +356,9 @@ class Memory:
         params, cents, cvalid = self._dev()
         clear = None
         if how == "verified" or rerank:
-            check, cmask, line, lmask, lens = self._checks()
-            out = ranked_kernel(params, geom, cents, cvalid, lens, check, cmask, line, lmask,
-                                np.float32(detour), self.encoder, self.raster, kq,
+            pts, owner, counts, line, lmask, lens = self._checks()
+            out = ranked_kernel(params, geom, cents, cvalid, lens, pts, owner, counts, line,
+                                lmask, np.float32(detour), self.encoder, self.raster, kq, kk,
                                 how == "verified", int(window))
             idx, dist, clear, cost, line_hits = (np.asarray(x) for x in out)
         else:
