@@ -21,9 +21,11 @@ TRIM = 0.25  # the seed's "Measuring Performance": drop 25 % at each end by runt
 
 COLUMNS = ["family", "goals", "robot", "planner", "runs", "solved %", "errors", "time limit",
            "pub solved %", "length", "pub length", "ratio", "time warm", "time solved",
-           "trimmed", "q1", "q3", "time cold", "pub time", "sdf", "roadmap", "guide", "tours",
-           "search", "verify"]
-STAGES = ("time_sdf", "time_roadmap", "time_guide", "time_tours", "time_search", "time_verify")
+           "trimmed", "q1", "q3", "time cold", "pub time", "sdf", "roadmap", "memory", "map",
+           "guide", "tours", "search", "verify"]
+# memory and map: mgmm's prediction and motion map (the roadmap it replaces is "-").
+STAGES = ("time_sdf", "time_roadmap", "time_memory", "time_map", "time_guide", "time_tours",
+          "time_search", "time_verify")
 
 
 def _num(value) -> float | None:
