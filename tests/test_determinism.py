@@ -71,8 +71,12 @@ def test_rescue_starts_on_iteration_counts_not_on_time_left(maze_scene):
     assert far.solved and far.rescue_starts
     near = grouped_search(maze_scene, sdf, robot, guide, start, 2, 1.4, cfg)
     assert near.iterations > 0
-    # every rescue the far run started by the near run's last iteration, the near run started
-    assert near.rescue_starts == [k for k in far.rescue_starts if k <= near.iterations]
+    # every rescue the far run started before the near run's last iteration, the near run
+    # started (at its last iteration the deadline may come first: a loaded machine stopped
+    # the near run at iteration 37 just where the far run's rescue began)
+    assert near.rescue_starts[:len([k for k in far.rescue_starts if k < near.iterations])] == \
+        [k for k in far.rescue_starts if k < near.iterations]
+    assert set(near.rescue_starts) <= set(far.rescue_starts)
     if near.solved:
         assert near.node == far.node and near.tree.size == far.tree.size
 
