@@ -8,7 +8,7 @@ GenerateMotionMap) and the `Guide` the grouped search follows over it.
 The motion map (`motion_map`):
 
 1. Every retrieved path the scene needs (start -> goal and goal -> goal, the top
-   `MapConfig.paths` of each) is resampled every `spacing` m; around every `every`-th
+   `MapConfig.paths` of each, fewer where `max_paths` in all would be passed) is resampled every `spacing` m; around every `every`-th
    point, `tries` positions are drawn in a disc of `radius` m with the path's heading, and
    the first `keep` valid ones are kept (the published code: every second point, 10 tries in
    a 4 m disc, 2 states kept). All tries of all paths go through ONE validity call
@@ -70,6 +70,13 @@ class MapConfig:
             top-1: cut 12, 0.193 s, 99.9 m (DROMOS 0.149 s, 79.6 m); maze-9 top-5 0.204 s,
             top-2 0.145 s, top-1 0.149 s (one unsolved), DROMOS 0.195 s; none cut. Where
             the map is cut, the stand-in path crosses obstacles and misleads the tree.
+        max_paths: paths in all beyond which each pair gets fewer than `paths`, but never
+            fewer than 2: min(paths, max(2, max_paths // pairs)), so 4-point scenes keep 5
+            per pair and 9- and 16-point ones the best 2 (the retrieval orders them by their
+            check in the scene). At 5 per pair a 16-point map cost as much as DROMOS's
+            roadmap (0.13 s); with the best 2, random-16 / maze-9 (published 100-109,
+            loaded VM): wall 0.386 / 0.299 s against 0.470 / 0.347 s, lengths within 1.5 %.
+            With 1, the map of the example storage-9-156 was cut.
         spacing: m between the points of a resampled retrieved path.
         every: sample around every `every`-th point.
         tries: positions drawn per sampled point; keep: at most this many valid ones kept.
@@ -82,6 +89,7 @@ class MapConfig:
     """
 
     paths: int = 5
+    max_paths: int = 128
     spacing: float = 1.0
     every: int = 2
     tries: int = 10
@@ -311,9 +319,10 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
     order = pred.memory.match(scene)
     n_pts = len(order)
     need = _needed_pairs(n_pts)
+    per_pair = min(cfg.paths, max(2, cfg.max_paths // max(len(need), 1)))
     paths = []
     for i, j in need.tolist():
-        paths += pred.paths(order[i], order[j])[: cfg.paths]
+        paths += pred.paths(order[i], order[j])[:per_pair]
     check_deadline(deadline)
     kept, tried = _sample_around(sdf, robot, paths, rng, cfg)
     verts = _thin(kept, cfg.thin, cfg.max_vertices, rng)
