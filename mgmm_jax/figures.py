@@ -304,6 +304,18 @@ def _log_y(ax) -> None:
     ax.yaxis.set_minor_formatter(Plain(labelOnlyBase=False))
 
 
+def _shared_legend(fig, axes) -> None:
+    """One legend under the figure with every label of `axes` once."""
+    handles, labels = [], []
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
+               frameon=False)
+
+
 def _goal_ticks(ax, goals) -> None:
     goals = sorted(set(goals))
     ax.set_xticks(goals)
@@ -367,15 +379,7 @@ def runtime_figure(stats: dict[tuple, GroupStats], dpi: int = DEFAULT_DPI):
                 ax.set_ylabel("runtime (s)")
             if i == len(robots) - 1:
                 ax.set_xlabel("goals")
-    handles, labels = [], []
-    for row in axes:
-        for ax in row:
-            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-                if lab not in labels:
-                    handles.append(h)
-                    labels.append(lab)
-    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
-               frameon=False)
+    _shared_legend(fig, [ax for row in axes for ax in row])
     fig.suptitle("Runtime: mean of the warm runs without the fastest and slowest 25 %\n"
                  "(bars: quartiles; % = solved, where < 100 %)", fontsize=10)
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
@@ -427,14 +431,7 @@ def distance_figure(stats: dict[tuple, GroupStats], dpi: int = DEFAULT_DPI):
         ax.set_xlabel("goals")
         ax.grid(True, axis="y", linewidth=0.3, alpha=0.6)
     axes[0].set_ylabel("solution length (m)")
-    handles, labels = [], []
-    for ax in axes:
-        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-            if lab not in labels:
-                handles.append(h)
-                labels.append(lab)
-    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=8,
-               frameon=False)
+    _shared_legend(fig, axes)
     title = "Solution length: median over solved runs (bars: quartiles)"
     if note:
         title += f" ({note})"
