@@ -358,7 +358,8 @@ class Memory:
         if how == "verified" or rerank:
             pts, owner, counts, line, lmask, lens = self._checks()
             out = ranked_kernel(params, geom, cents, cvalid, lens, pts, owner, counts, line,
-                                lmask, np.float32(detour), self.encoder, self.raster, kq, kk,
+                                lmask, np.float32(detour), self.encoder, self.raster, kq,
+                                kk if how == "verified" else kq,  # mean<n> reads n columns
                                 how == "verified", int(window))
             idx, dist, clear, cost, line_hits = (np.asarray(x) for x in out)
         else:
