@@ -18,6 +18,7 @@ from memory_fixture import small_memory
 import mgmm_jax as mg
 from mgmm_jax.memory import bundle
 from mgmm_jax.memory.guide import (
+    CELLS,
     MapConfig,
     MemoryGuide,
     _resample_with_heading,
@@ -299,9 +300,9 @@ def test_bench_reads_the_published_mgmm_results():
     """The bench's published_* columns for mgmm come from Results-MGMM (instance-named)."""
     import csv
 
-    from mgmm_jax.bench.tasks import PublishedResults
-
     from conftest import SHARED as root
+
+    from mgmm_jax.bench.tasks import PublishedResults
 
     path = root / "Results-MGMM" / "MgmmRandomForCar_2.csv"
     if not path.is_file():
@@ -312,3 +313,22 @@ def test_bench_reads_the_published_mgmm_results():
     assert got["published_solved"] == int(float(line["solved"]))
     assert float(got["published_time"]) == pytest.approx(float(line["total_s"]))
     assert PublishedResults(root).fields("mgmm", "snake", "random", 2, 7) == {}
+
+
+@pytest.mark.parametrize("cell", CELLS)
+def test_every_shipped_memory_loads_and_predicts(cell):
+    """Each shipped bundle loads from the package and predicts every pair of a generated
+    scene of its cell (no ../shared needed)."""
+    from mgmm_jax.memory.dataset import parse_cell
+
+    if not (bundle.DATA_DIR / f"{cell}.npz").is_file():
+        pytest.skip(f"no shipped memory {cell}.npz in this checkout")
+    mem = mg.load_memory(cell)
+    family, grid = parse_cell(cell)
+    scene = make_family(family).sample(grid, 7)
+    pred = mem.predict(scene)
+    p = grid * grid
+    assert mem.cell == cell and pred.distances.shape == (p, p)
+    off = ~np.eye(p, dtype=bool)
+    assert np.all(np.isfinite(pred.distances)) and np.all(pred.distances[off] > 0)
+    assert all(pred.paths(a, b) for a, b in mem.pairs)
