@@ -44,6 +44,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from mgmm_jax.atomic import atomic_open
+from mgmm_jax.bench.summary import finite_float
 from mgmm_jax.errors import MgmmError
 
 FIGURES = ("runtime", "distance", "published", "predictions")
@@ -129,14 +130,6 @@ def _int(value) -> int | None:
     except (TypeError, ValueError):
         return None
     return int(v) if math.isfinite(v) and v == int(v) else None
-
-
-def _float(value) -> float | None:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
 
 
 def _planner_key(p: str):
@@ -253,11 +246,11 @@ def published_stats(rows) -> dict[tuple, PublishedStats]:
         if robot != "car" or not pub:
             continue
         paired = [r for r in pub if not is_error(r) and r.get("warm") == "1"
-                  and _float(r.get("runtime_s")) is not None
-                  and _float(r.get("published_time")) is not None]
+                  and finite_float(r.get("runtime_s")) is not None
+                  and finite_float(r.get("published_time")) is not None]
         both = [r for r in pub if not is_error(r) and r.get("solved") == "1"
-                and r["published_solved"] == "1" and _float(r.get("length"))
-                and _float(r.get("published_length"))]
+                and r["published_solved"] == "1" and finite_float(r.get("length"))
+                and finite_float(r.get("published_length"))]
         ours_t = [r["runtime_s"] for r in paired]
         pub_t = [r["published_time"] for r in paired]
         q1, q3 = quartiles(ours_t)

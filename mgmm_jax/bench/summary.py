@@ -28,7 +28,8 @@ STAGES = ("time_sdf", "time_roadmap", "time_memory", "time_map", "time_guide", "
           "time_search", "time_verify")
 
 
-def _num(value) -> float | None:
+def finite_float(value) -> float | None:
+    """A CSV cell as a finite float, None for empty, non-numeric, NaN or inf."""
     try:
         v = float(value)
     except (TypeError, ValueError):
@@ -37,7 +38,7 @@ def _num(value) -> float | None:
 
 
 def _values(values) -> list[float]:
-    return [v for v in (_num(x) for x in values) if v is not None]
+    return [v for v in (finite_float(x) for x in values) if v is not None]
 
 
 def median(values) -> float | None:
@@ -76,7 +77,7 @@ def _cell(value, spec: str) -> str:
 def _order(k):
     fam, goals, robot, planner = k
     fi = FAMILY_ORDER.index(fam) if fam in FAMILY_ORDER else len(FAMILY_ORDER)
-    return fi, fam, _num(goals) or 0, robot, planner
+    return fi, fam, finite_float(goals) or 0, robot, planner
 
 
 def group_cells(key: tuple, g: list[dict]) -> list[str]:
@@ -85,7 +86,7 @@ def group_cells(key: tuple, g: list[dict]) -> list[str]:
     solved = [r for r in timed if r.get("solved") == "1"]
     pub = [r for r in g if r.get("published_solved") in ("0", "1")]
     both = [r for r in solved if r.get("published_solved") == "1"
-            and _num(r.get("length")) and _num(r.get("published_length"))]
+            and finite_float(r.get("length")) and finite_float(r.get("published_length"))]
     warm = [r for r in timed if r.get("warm") == "1"]
     cold = [r for r in timed if r.get("warm") == "0"]
     warm_t = [r.get("runtime_s") for r in warm]
