@@ -42,6 +42,16 @@ BOUND_TOL = 1e-6
 VERIFY_CHUNK = 1024  # exact checks between two looks at verify's deadline
 
 
+def _trajectory_json(t) -> dict:
+    """The trajectory fields that a Solution and a PartialTrajectory share, as JSON."""
+    return {"states": np.asarray(t.states, dtype=np.float64).tolist(),
+            "controls": np.asarray(t.controls, dtype=np.float64).tolist(),
+            "dt": np.asarray(t.dt, dtype=np.float64).tolist(),
+            "goal_order": [int(g) for g in t.goal_order],
+            "goal_reached_at": [int(k) for k in t.goal_reached_at],
+            "length": float(t.length)}
+
+
 @dataclasses.dataclass
 class PartialTrajectory:
     """The verified trajectory of an unsolved run to the last goal it reached.
@@ -64,12 +74,7 @@ class PartialTrajectory:
     length: float
 
     def to_json(self) -> dict:
-        return {"states": np.asarray(self.states, dtype=np.float64).tolist(),
-                "controls": np.asarray(self.controls, dtype=np.float64).tolist(),
-                "dt": np.asarray(self.dt, dtype=np.float64).tolist(),
-                "goal_order": [int(g) for g in self.goal_order],
-                "goal_reached_at": [int(k) for k in self.goal_reached_at],
-                "length": float(self.length)}
+        return _trajectory_json(self)
 
     @classmethod
     def from_json(cls, data, where: str = "stats.partial") -> PartialTrajectory:
@@ -149,12 +154,7 @@ class Solution:
             "planner": self.planner,
             "robot": self.robot,
             "solved": bool(self.solved),
-            "states": np.asarray(self.states, dtype=np.float64).tolist(),
-            "controls": np.asarray(self.controls, dtype=np.float64).tolist(),
-            "dt": np.asarray(self.dt, dtype=np.float64).tolist(),
-            "goal_order": [int(g) for g in self.goal_order],
-            "goal_reached_at": [int(k) for k in self.goal_reached_at],
-            "length": float(self.length),
+            **_trajectory_json(self),
             "runtime_s": float(self.runtime_s),
             "stats": {**_jsonable(self.stats),
                       **({"partial": self.partial.to_json()} if self.partial is not None else {})},
