@@ -40,7 +40,8 @@ absent when its stage did not run):
 
 and counters: iterations, tree_size, extensions, groups (DROMOS, MGMM), rescues (DROMOS,
 MGMM), goals_done (SequentialRRT), roadmap_edges, verify_exact_checks; MGMM: map_vertices,
-map_edges (checked edges kept), map_samples (positions tried), map_cut (pairs the map did
+map_edges (checked edges kept), map_samples (positions tried), map_filled (uniform samples
+added where the map around the retrieved paths was cut), map_cut (pairs the map still did
 not connect, whose retrieved path stood in), memory_cell.
 """
 

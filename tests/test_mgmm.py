@@ -133,6 +133,40 @@ def test_stand_in_path_where_the_map_is_cut(memory, held_out):
     np.testing.assert_allclose(guide.goal_distances(), mmap.costs)
 
 
+class _StraightPaths:
+    """A prediction whose only retrieved path of every pair is the straight segment."""
+
+    def __init__(self, pred, scene):
+        self._pred, self.memory, self.distances = pred, pred.memory, pred.distances
+        self._pts = pred.memory.points
+
+    def paths(self, a, b):
+        return [np.stack([self._pts[a], self._pts[b]])]
+
+
+def test_uniform_fill_connects_a_map_whose_retrieved_paths_are_blocked(memory, held_out):
+    """A wall across the start -> goal 0 segment (with a way around it) and straight
+    "retrieved" paths: the map around the paths alone is cut there; with the fill's uniform
+    samples it connects every pair over checked edges, and no path stands in."""
+    base = held_out[0]
+    a, b = base.start[:2], base.goals[0, :2]
+    mid, d = 0.5 * (a + b), np.abs(b - a)
+    half = np.array([0.3, 6.0]) if d[0] >= d[1] else np.array([6.0, 0.3])
+    scene = dataclasses.replace(base, name=base.name + "-wall",
+                                obstacles=(*base.obstacles, Box(mid, half)))
+    pred = _StraightPaths(memory.predict(scene), scene)
+    robot, sdf = mg.make_robot("car"), scene_sdf(scene)
+    cut = motion_map(scene, sdf, robot, pred, np.random.default_rng(0), MapConfig(fill=0))
+    assert (0, 1) in cut.cut and cut.filled == 0
+    mmap = motion_map(scene, sdf, robot, pred, np.random.default_rng(0), MapConfig())
+    assert mmap.cut == [] and mmap.stand_ins == [] and mmap.filled == MapConfig().fill
+    rm = mmap.roadmap
+    assert np.all(np.isfinite(rm.dist[:, rm.goal_vertex]))
+    assert np.all(np.isfinite(rm.dist[:, rm.start_vertex]))
+    # the way to goal 0 goes around the wall: longer than the straight segment
+    assert mmap.start_costs[0] > np.linalg.norm(b - a) + 1.0
+
+
 def test_guide_hands_the_map_costs_to_the_tours(memory, held_out):
     """Without a cut, the map's cost table is what the guide hands the tours."""
     mmap, _ = _map(held_out[1], memory)

@@ -17,9 +17,10 @@ The motion map (`motion_map`):
    pairs share corridors), capped at `max_vertices`, and joined to their nearest
    neighbours; the edges are checked on the SDF grid in ONE batched call, and Dijkstra runs
    from every goal (`planning.roadmap.connect_roadmap`: the map is a `Roadmap`).
-3. Where the map does not connect two of the scene's points, the retrieved top-1 path
-   stands in (the seed: "we call the motion memory again to use the predicted trajectory as
-   an alternative path"): its points become vertices joined along the path by unchecked
+3. Where the map does not connect two of the scene's points, `MapConfig.fill` uniform
+   samples (DROMOS's sampler) join it and it is connected once more; where it still does
+   not, the retrieved top-1 path stands in (the seed: "we call the motion memory again to
+   use the predicted trajectory as an alternative path"): its points become vertices joined along the path by unchecked
    edges, and Dijkstra runs once more; the pair's entry of the cost table is then the
    memory's predicted distance instead of the map's.
 
@@ -45,7 +46,13 @@ import numpy as np
 from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import POINT_TOL, cell_points
 from mgmm_jax.planning.extend import check_deadline
-from mgmm_jax.planning.roadmap import Roadmap, RoadmapConfig, RoadmapGuide, connect_roadmap
+from mgmm_jax.planning.roadmap import (
+    Roadmap,
+    RoadmapConfig,
+    RoadmapGuide,
+    connect_roadmap,
+    sample_states,
+)
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid
@@ -86,6 +93,13 @@ class MapConfig:
         neighbors, max_edge, edge_step: the kNN edges (m) and their check spacing (m). At
             max_edge 4 m the check shares its compiled kernel with the roadmap's 2-4 m class.
         stand_in_step: m between the vertices of a stand-in (retrieved) path.
+        fill: where the map around the retrieved paths does not connect a pair the tours
+            need, this many uniform samples (`planning.roadmap.sample_states`, as DROMOS
+            samples) join it before a stand-in path is used (0: never). The retrieved
+            paths then missed a way the scene has, which published held-out scenes never
+            did (0 of 240, 20 per cell) and generated ones did in 4 of 240 (4-point
+            cells); there, without the fill, the stand-in ran through a wall and the tree
+            did not find random-4-gen-5001's way in 10 s (DROMOS: 0.14 s).
     """
 
     paths: int = 5
@@ -101,6 +115,7 @@ class MapConfig:
     max_edge: float = 4.0
     edge_step: float = 0.2
     stand_in_step: float = 1.0
+    fill: int = 1000
 
 
 @dataclasses.dataclass
@@ -117,8 +132,9 @@ class MotionMap:
         cut: (i, j) scene-point pairs (0 = start, 1+g = goal g) the map did not connect
             (each unordered pair once), whose retrieved path stands in.
         stand_ins: the stand-in polylines f64[n,2], one per `cut` pair.
-        map_vertices: sampled vertices; samples: positions tried; checked_edges: kept
-            checked edges.
+        map_vertices: sampled vertices (fill samples included); samples: positions tried;
+            checked_edges: kept checked edges; filled: uniform samples added because the
+            map was cut (`MapConfig.fill`; 0 when it was not).
         order: i64[G+1] the memory point of the start and of each goal.
     """
 
@@ -131,6 +147,7 @@ class MotionMap:
     samples: int
     checked_edges: int
     order: np.ndarray
+    filled: int = 0
 
 
 @functools.cache
@@ -330,13 +347,19 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
     rcfg = RoadmapConfig(neighbors=cfg.neighbors, edge_step=cfg.edge_step, max_edge=cfg.max_edge)
     classes = ((0.0, np.inf),)
     rm = connect_roadmap(scene, sdf, robot, verts, rcfg, deadline, classes=classes)
+    table = _point_table(rm, n_pts)
+    filled = 0
+    if cfg.fill and not np.isfinite(table[need[:, 0], need[:, 1]]).all():
+        # Cut: the retrieved paths miss a way the scene has. Uniform samples (DROMOS's
+        # sampler, `fill` of them) join the map before any path has to stand in.
+        check_deadline(deadline)
+        extra = sample_states(scene, sdf, robot, cfg.fill, rng, headings=8,
+                              deadline=deadline)[:, :2]
+        verts, filled = np.concatenate([verts, extra]), len(extra)
+        rm = connect_roadmap(scene, sdf, robot, verts, rcfg, deadline, classes=classes)
+        table = _point_table(rm, n_pts)
     checked = len(rm.edges)
     g = scene.n_goals
-    point_vertex = np.concatenate([[rm.start_vertex], rm.goal_vertex])
-    # dist_map[i, j]: map distance from scene point i to scene point j (undirected).
-    dist_map = rm.dist[:, point_vertex].T  # [G+1, G]: point i -> goal j
-    table = np.zeros((n_pts, n_pts))
-    table[:, 1:] = dist_map
     predicted = pred.distances[order[:, None], order[None, :]]
     # A pair with no retrieved cluster has no prediction: as RoadmapGuide does where its
     # roadmap is disconnected, twice the straight line plus 1 km stands in (finite, last).
@@ -383,7 +406,16 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
     costs = np.where(np.isfinite(table), table, predicted)
     return MotionMap(roadmap=rm, costs=costs[1:, 1:].copy(), start_costs=costs[0, 1:].copy(),
                      cut=cut, stand_ins=stand_ins, map_vertices=len(verts), samples=tried,
-                     checked_edges=checked, order=order)
+                     checked_edges=checked, order=order, filled=filled)
+
+
+def _point_table(rm: Roadmap, n_pts: int) -> np.ndarray:
+    """f64[P,P]: map distance from scene point i (0 = start, 1+g = goal g) to point j (column
+    0, the start as a destination, is 0: the tours never end there); inf where cut."""
+    point_vertex = np.concatenate([[rm.start_vertex], rm.goal_vertex])
+    table = np.zeros((n_pts, n_pts))
+    table[:, 1:] = rm.dist[:, point_vertex].T  # [G+1, G]: point i -> goal j (undirected)
+    return table
 
 
 class MemoryGuide(RoadmapGuide):
@@ -415,5 +447,6 @@ def predict_and_map(scene: Scene, sdf: SdfGrid, robot: Robot, memory: Memory, k:
     mmap = motion_map(scene, sdf, robot, pred, rng, cfg, deadline)
     stats["time_map"] = time.perf_counter() - t
     stats.update(map_vertices=mmap.map_vertices, map_edges=mmap.checked_edges,
-                 map_samples=mmap.samples, map_cut=len(mmap.cut), memory_cell=memory.cell)
+                 map_samples=mmap.samples, map_cut=len(mmap.cut), map_filled=mmap.filled,
+                 memory_cell=memory.cell)
     return mmap
