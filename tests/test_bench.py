@@ -307,6 +307,39 @@ def test_trimmed_mean_and_quartiles_against_a_hand_computed_example(tmp_path):
         "7.000", "9.250", "2.750", "22.500"]
 
 
+def test_planners_against_dromos_table(tmp_path):
+    """The comparison table under the summary: per cell mgmm's median warm time and length
+    over dromos's, its time over the published median, and the geometric mean over cells."""
+    def row(i, fam, planner, t, length, pub=""):
+        return {"scene": f"{fam}-{i}", "family": fam, "goals": "3", "robot": "car",
+                "planner": planner, "seed": "0", "solved": "1", "length": str(length),
+                "runtime_s": str(t), "warm": "1", "time_limit": "10",
+                "published_solved": "1" if pub else "", "published_time": str(pub)}
+
+    rows = [row(i, "maze", "dromos", t, 100 + i) for i, t in enumerate([1.0, 2.0, 3.0])]
+    rows += [row(i, "maze", "mgmm", t, 105, pub=p)
+             for i, (t, p) in enumerate([(0.5, 1.0), (1.0, 1.0), (9.0, 1.0)])]
+    rows += [row(0, "curve", "dromos", 4.0, 50), row(0, "curve", "mgmm", 2.0, 60)]
+    path = tmp_path / "c.csv"
+    bench.write_csv_atomic(path, rows)
+    text = bench.summarize(path)
+    assert "| family | goals | robot | planner | time / dromos | length / dromos | time / pub |" in text
+    # maze: medians 1.0 / 2.0 s and 105 / 101 m; published median 1.0 s
+    assert "| maze | 3 | car | mgmm | 0.50 | 1.04 | 1.00 |" in text
+    assert "| curve | 3 | car | mgmm | 0.50 | 1.20 | - |" in text
+    # geometric means: sqrt(0.5 * 0.5), sqrt(105/101 * 1.2), the one published cell
+    assert "| geometric mean | 2 cells | car | mgmm | 0.50 | 1.12 | 1.00 |" in text
+
+
+def test_no_comparison_table_with_one_planner(tmp_path):
+    path = tmp_path / "d.csv"
+    bench.write_csv_atomic(path, [
+        {"scene": "s0", "family": "maze", "goals": "3", "robot": "car", "planner": "dromos",
+         "seed": "0", "solved": "1", "length": "5", "runtime_s": "1", "warm": "1",
+         "time_limit": "10"}])
+    assert "time / dromos" not in bench.summarize(path)
+
+
 @pytest.mark.parametrize("argv", [
     ["--planners", "nope", "--scenes", "x", "--out", "o.csv"],
     ["--scenes", "/does/not/exist", "--out", "o.csv"],

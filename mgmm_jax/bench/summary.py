@@ -1,6 +1,7 @@
 """The summary tables of a results file (`python -m mgmm_jax.bench --summary-only CSV`).
 
-One markdown row per (family, goals, robot, planner). Error rows (a scene that did not
+One markdown row per (family, goals, robot, planner), then (where a cell has DROMOS and
+another planner) each planner's median time and length over DROMOS's in the same file. Error rows (a scene that did not
 load, a refused start, a crash) count in `runs` and `errors` but in no timing; runs that hit
 the time limit count in `time limit` and in the timings over all runs, not in `time solved`.
 The seed paper's statistic is `trimmed`: the mean runtime after removing the lower and
@@ -109,6 +110,63 @@ def group_cells(key: tuple, g: list[dict]) -> list[str]:
     return cells
 
 
+BASELINE = "dromos"
+COMPARE_COLUMNS = ["family", "goals", "robot", "planner", f"time / {BASELINE}",
+                   f"length / {BASELINE}", "time / pub"]
+
+
+def _geomean(values) -> float | None:
+    vals = [v for v in values if v is not None and v > 0]
+    return math.exp(sum(math.log(v) for v in vals) / len(vals)) if vals else None
+
+
+def _ratio(a, b) -> float | None:
+    return a / b if a is not None and b else None
+
+
+def compare_lines(groups: dict, baseline: str = BASELINE) -> list[str]:
+    """A markdown table of every other planner against `baseline` in the same (family,
+    goals, robot): median warm time / the baseline's, median solved length / the
+    baseline's, and median warm time / the published median of the same runs (car); then
+    the geometric mean over cells per (robot, planner). [] when no cell has two planners."""
+    cells = defaultdict(dict)
+    for (fam, goals, robot, planner), g in groups.items():
+        cells[(fam, goals, robot)][planner] = g
+
+    def stats(g):
+        timed = [r for r in g if not is_error(r)]
+        warm = [r.get("runtime_s") for r in timed if r.get("warm") == "1"]
+        length = median(r.get("length") for r in timed if r.get("solved") == "1")
+        return median(warm), length, median(r.get("published_time") for r in g
+                                            if r.get("published_solved") in ("0", "1"))
+
+    lines, means = [], defaultdict(lambda: ([], [], []))
+    for (fam, goals, robot) in sorted(cells, key=lambda k: _order((*k, ""))):
+        by = cells[(fam, goals, robot)]
+        if baseline not in by:
+            continue
+        t0, l0, _ = stats(by[baseline])
+        for planner in sorted(p for p in by if p != baseline):
+            t, ln, pub = stats(by[planner])
+            row = (_ratio(t, t0), _ratio(ln, l0), _ratio(t, pub))
+            for acc, v in zip(means[(robot, planner)], row):
+                acc.append(v)
+            lines.append("| " + " | ".join([fam or "-", goals or "-", robot, planner,
+                                            *(_cell(v, ".2f") for v in row)]) + " |")
+    if not lines:
+        return []
+    for (robot, planner), acc in sorted(means.items()):
+        lines.append("| " + " | ".join(["geometric mean", f"{len(acc[0])} cells", robot,
+                                        planner, *(_cell(_geomean(a), ".2f") for a in acc)])
+                     + " |")
+    head = ["| " + " | ".join(COMPARE_COLUMNS) + " |", "|" + "---|" * len(COMPARE_COLUMNS)]
+    return ["", *head, *lines, "",
+            (f"time / {baseline}: median warm time over the {baseline} median of the same "
+             f"cell and robot in this file; length / {baseline}: the same for the median "
+             "length of solved runs; time / pub: median warm time over the published C++ "
+             "median of the same instances (car; for mgmm the published MGMM).")]
+
+
 def summarize(path) -> str:
     """A markdown table per (family, goals, robot, planner) of a results CSV, and a footer."""
     path = Path(path)
@@ -127,6 +185,7 @@ def summarize(path) -> str:
     n_solved = sum(r.get("solved") == "1" and not is_error(r) for r in rows)
     n_limit = sum(r.get("reason") == TIME_LIMIT and not is_error(r) for r in rows)
     kinds = ", ".join(f"{k} {n}" for k, n in sorted(errors.items()))
+    compare = compare_lines(groups)
     lines += ["", (f"{len(rows)} runs in {path}: {n_solved} solved, {sum(errors.values())} "
                    f"errors{f' ({kinds})' if kinds else ''}, {n_limit} at the time limit."),
               "",
@@ -140,4 +199,4 @@ def summarize(path) -> str:
                "quartiles; time cold: median over first runs (their kernels compiled just "
                "before, in compile_s, unless --no-warmup); stages: medians. pub: the published "
                "C++ results (car, Ryzen 9 5900X) on the same instances.")]
-    return "\n".join(lines)
+    return "\n".join(lines + compare)
