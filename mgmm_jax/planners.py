@@ -94,6 +94,15 @@ class SequentialRRTConfig:
     rrt: RRTConfig = RRTConfig()  # noqa: RUF009
 
 
+# MGMM's search: DROMOS's, plus tour rollouts along the retrieved paths (`SearchConfig.track`).
+# Chosen on generated scenes (seeds 5000-5009; neither the memories nor the benchmark saw
+# them) among 4 / 8 / 16 rollouts and 2-4 points ahead: 4 rollouts 3 points (1.5 m) ahead
+# took MGMM from 0.83 / 1.08 / 0.96x DROMOS's median wall time to 0.69 / 0.72 / 0.70x on
+# random-4 / storage-16 / curve-9 (maze-9: 0.87 -> 0.64x), lengths 1-4 % shorter. DROMOS
+# with the same rollouts along its roadmap's paths: 0.95-1.05x (its paths are jagged).
+MGMM_SEARCH = SearchConfig(track=4, track_ahead=3)
+
+
 @dataclasses.dataclass(frozen=True)
 class MgmmConfig:
     """MGMM: the motion memory (a `Memory`, a bundle path, or None for the shipped bundle of
@@ -103,7 +112,7 @@ class MgmmConfig:
     memory: object = None
     k: int = 5
     map: MapConfig = MapConfig()  # noqa: RUF009
-    search: SearchConfig = SearchConfig()  # noqa: RUF009
+    search: SearchConfig = MGMM_SEARCH  # noqa: RUF009
     lookahead: float = 5.0
 
 

@@ -51,6 +51,8 @@ from mgmm_jax.planning.roadmap import (
     RoadmapConfig,
     RoadmapGuide,
     connect_roadmap,
+    half_width,
+    resample_legs,
     sample_states,
 )
 from mgmm_jax.robots.models import Robot
@@ -148,6 +150,7 @@ class MotionMap:
     checked_edges: int
     order: np.ndarray
     filled: int = 0
+    top: dict = dataclasses.field(default_factory=dict)  # (i, j) -> the clear retrieved top-1
 
 
 @functools.cache
@@ -338,8 +341,13 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
     need = _needed_pairs(n_pts)
     per_pair = min(cfg.paths, max(2, cfg.max_paths // max(len(need), 1)))
     paths = []
+    tops = {}
     for i, j in need.tolist():
-        paths += pred.paths(order[i], order[j])[:per_pair]
+        got = pred.paths(order[i], order[j])[:per_pair]
+        paths += got
+        if got:
+            tops[(i, j)] = got[0]
+    top = _clear_paths(sdf, robot, tops)
     check_deadline(deadline)
     kept, tried = _sample_around(sdf, robot, paths, rng, cfg)
     verts = _thin(kept, cfg.thin, cfg.max_vertices, rng)
@@ -406,7 +414,34 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
     costs = np.where(np.isfinite(table), table, predicted)
     return MotionMap(roadmap=rm, costs=costs[1:, 1:].copy(), start_costs=costs[0, 1:].copy(),
                      cut=cut, stand_ins=stand_ins, map_vertices=len(verts), samples=tried,
-                     checked_edges=checked, order=order, filled=filled)
+                     checked_edges=checked, order=order, filled=filled, top=top)
+
+
+def _clear_paths(sdf: SdfGrid, robot: Robot, paths: dict, step: float = 0.25) -> dict:
+    """The entries of `paths` (key -> f64[n,2] polyline) whose every point, resampled every
+    `step` m, clears a disc of the robot's half-width on the SDF grid (its certified
+    bound): one numpy pass over all of them."""
+    if not paths:
+        return {}
+    keys = list(paths)
+    pts, owner = [], []
+    for n, key in enumerate(keys):
+        p, _ = _resample_with_heading(paths[key], step)
+        pts.append(p)
+        owner.append(np.full(len(p), n))
+    pts, owner = np.concatenate(pts), np.concatenate(owner)
+    values = np.asarray(sdf.values)
+    h, w = values.shape
+    g = (pts - np.asarray(sdf.origin, np.float64)) / float(sdf.cell)
+    gx, gy = np.clip(g[:, 0], 0.0, w - 1.001), np.clip(g[:, 1], 0.0, h - 1.001)
+    x0, y0 = np.floor(gx).astype(np.int64), np.floor(gy).astype(np.int64)
+    fx, fy = gx - x0, gy - y0
+    top = values[y0, x0] + fx * (values[y0, x0 + 1] - values[y0, x0])
+    bot = values[y0 + 1, x0] + fx * (values[y0 + 1, x0 + 1] - values[y0 + 1, x0])
+    ok = top + fy * (bot - top) - float(sdf.error) > half_width(robot)
+    bad = np.zeros(len(keys), bool)
+    np.logical_or.at(bad, owner, ~ok)
+    return {key: paths[key] for n, key in enumerate(keys) if not bad[n]}
 
 
 def _point_table(rm: Roadmap, n_pts: int) -> np.ndarray:
@@ -433,6 +468,26 @@ class MemoryGuide(RoadmapGuide):
 
     def goal_distances(self) -> np.ndarray:
         return self.map.costs.copy()
+
+    def tour_path(self, order, spacing: float = 0.5, origin: int = -1):
+        """The tour's path for the search's rollouts: per leg the retrieved top-1 path where
+        it clears the SDF grid (`MotionMap.top`: driven by the robot in a past scene, so
+        smoother than the map's), else the map's path (`RoadmapGuide.tour_path`)."""
+        pts = np.concatenate([self.rm.xy[self.rm.start_vertex][None],
+                              self.rm.xy[self.rm.goal_vertex]])
+        legs, prev = [], origin + 1
+        for g in order:
+            p = self.map.top.get((prev, g + 1))
+            if p is None:
+                leg = self._leg(prev, g)
+                if leg is None:
+                    return None
+            else:
+                leg = np.concatenate([pts[prev][None], np.asarray(p, np.float64)[1:-1],
+                                      pts[g + 1][None]])
+            legs.append(leg)
+            prev = g + 1
+        return resample_legs(legs, spacing)
 
 
 def predict_and_map(scene: Scene, sdf: SdfGrid, robot: Robot, memory: Memory, k: int,

@@ -280,3 +280,44 @@ class RoadmapGuide:
 
     def waypoint(self, region, goal) -> np.ndarray:
         return self.rm.xy[self._wp[goal, region]]
+
+    def tour_path(self, order, spacing: float = 0.5, origin: int = -1):
+        """The roadmap's path from the start (origin -1) or goal `origin` through the goals
+        in `order`, for the search's tour rollouts (`SearchConfig.track`): (f64[n,2] points
+        every `spacing` m, i64[len(order)] the index of each goal's centre on it), or None
+        where the roadmap does not connect two consecutive points of the tour."""
+        legs, prev = [], origin + 1
+        for g in order:
+            leg = self._leg(prev, g)
+            if leg is None:
+                return None
+            legs.append(leg)
+            prev = g + 1
+        return resample_legs(legs, spacing)
+
+    def _leg(self, point: int, goal: int):
+        """f64[n,2] the roadmap path from scene point `point` (0 = start, 1+g = goal g) to
+        goal `goal`, or None where they are not connected."""
+        rm = self.rm
+        v = rm.start_vertex if point == 0 else rm.goal_vertex[point - 1]
+        if not np.isfinite(rm.dist[goal, v]):
+            return None
+        return rm.xy[rm.path(v, goal)]
+
+
+def resample_legs(legs: list, spacing: float):
+    """Polylines joined end to start, resampled every `spacing` m per leg (each leg's last
+    point kept exactly): (f64[n,2], i64[len(legs)] the index of each leg's last point)."""
+    out, ends = [np.asarray(legs[0][0], np.float64)[None]], []
+    n = 1
+    for leg in legs:
+        leg = np.asarray(leg, np.float64).reshape(-1, 2)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(leg, axis=0), axis=1))])
+        if s[-1] > 1e-9:
+            t = np.append(np.arange(spacing, s[-1] - 0.5 * spacing, spacing), s[-1])
+            pts = np.stack([np.interp(t, s, leg[:, 0]), np.interp(t, s, leg[:, 1])], axis=1)
+            out.append(pts)
+            n += len(pts)
+        ends.append(n - 1)
+    return np.concatenate(out), np.asarray(ends, np.int64)
+

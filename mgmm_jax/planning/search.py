@@ -30,6 +30,7 @@ import logging
 import time
 from typing import Protocol
 
+import jax
 import numpy as np
 
 from mgmm_jax.planning.extend import (
@@ -39,7 +40,7 @@ from mgmm_jax.planning.extend import (
     extend_tree,
 )
 from mgmm_jax.planning.lattice import Lattice, build_lattice
-from mgmm_jax.planning.steer import SteerConfig
+from mgmm_jax.planning.steer import MAX_GOALS, SteerConfig, track_batch
 from mgmm_jax.planning.tours import make_tour_solver
 from mgmm_jax.planning.tree import MotionTree
 from mgmm_jax.robots.models import Robot
@@ -94,6 +95,10 @@ class Guide(Protocol):
         """f64[G, G]: the guide's cost from goal i to goal j (finite; the diagonal 0), the
         input of the exact tour table (`planning/tours.py`). Called once per search."""
 
+    # Optional: tour_path(order) -> (f64[n,2] a path from the start through the goals in
+    # `order`, i64[len(order)] each goal's index on it) or None, for `SearchConfig.track`
+    # (RoadmapGuide has one).
+
     def waypoint(self, region, goal) -> np.ndarray:
         """The point to steer toward from `region` on the way to `goal`: a few metres ahead
         along the guide's path (the goal's centre when it is that close).
@@ -134,6 +139,13 @@ class SearchConfig:
             more goals are reached anywhere; a new stall starts a new one.
         rescue_window: the largest side (m) of a lattice window; rescue_margin (m) around
             the nodes (and the goal, when it is within rescue_goal_radius m).
+        track: tour rollouts before the first iteration (0: none; a guide without
+            `tour_path` gets none): `track` forward rollouts from the root follow the
+            guide's path through the root's tour (`Guide.tour_path`, points every
+            `track_spacing` m) with a target `track_ahead` points ahead
+            (`planning.steer.track_batch`), in up to `track_chunks` kernel calls of
+            `track_steps` steps; their steps join the tree (and its groups) like an
+            extension's, and a rollout that reaches every goal solves the search at once.
     """
 
     batch: int = 64
@@ -153,6 +165,11 @@ class SearchConfig:
     rescue_window: float = 14.0
     rescue_margin: float = 4.0
     rescue_goal_radius: float = 9.0
+    track: int = 0
+    track_steps: int = 256
+    track_chunks: int = 8
+    track_ahead: int = 6
+    track_spacing: float = 0.5
 
 
 @dataclasses.dataclass
@@ -316,6 +333,9 @@ class _State:
     rescue_seconds: float = 0.0
     rescue_starts: list = dataclasses.field(default_factory=list)
     best_goals: int = 0  # the most goals any node has reached so far
+    track_best: int = 0  # ... as the tour rollouts' trigger counts it (every robot)
+    track_calls: int = 0  # tour rollouts started
+    track_chunks: int = 0  # their kernel calls
     last_gain_it: int = 0  # the iteration that set best_goals (or ended a rescue)
 
     @property
@@ -472,11 +492,91 @@ def _update(s: _State, ids: np.ndarray, masks: np.ndarray, steps: np.ndarray) ->
     done = np.flatnonzero((masks == s.setup.full) & (ids >= 0))
     if len(done):
         return int(ids.reshape(-1)[done[0]])
-    k = np.arange(s.cfg.max_steps)[None, :]
+    k = np.arange(ids.shape[1])[None, :]
     file_mask = (ids >= 0) & (((k + 1) % s.cfg.file_every == 0) | (k == steps[:, None] - 1))
     if file_mask.any():
         s.groups.file(s.tree, ids[file_mask])
     return -1
+
+
+_TRACK_POINTS = 2048  # tour rollout paths are padded (or cut) to this many points
+_TRACK_INDEX = 0xFFFF0000  # the rollouts' key indices: apart from the iterations' 0, 1, ...
+
+
+def _track(s: _State, node: int = 0) -> int:
+    """Tour rollouts (`SearchConfig.track`) from tree node `node` (the root, or a node that
+    has just reached more goals than any before, inside the goal it reached last) along the
+    guide's path through its tour of the goals it has not reached: the first node that
+    reached every goal, or -1 after filing the rollouts' steps into their groups."""
+    cfg, su, tree = s.cfg, s.setup, s.tree
+    tour_path = getattr(s.guide, "tour_path", None)
+    if cfg.track <= 0 or tour_path is None:
+        return -1
+    xy = tree.states[node : node + 1, :2].astype(np.float64)
+    region = int(s.guide.region(xy)[0])
+    unreached = su.full & ~int(tree.reached[node])
+    origin = -1
+    if node:  # it stands in the goal it reached last: the path starts at that goal
+        inside = np.all(np.abs(xy - s.scene.goals[:, :2]) <= s.scene.goals[:, 2:], axis=1)
+        hits = np.flatnonzero(inside & ((int(tree.reached[node]) >> np.arange(s.scene.n_goals)) & 1
+                                        ).astype(bool))
+        if len(hits) == 0:
+            return -1
+        origin = int(hits[0])
+    order, cost = s.groups.tours.tour(s.guide.start_costs(region), unreached)
+    got = tour_path(order, cfg.track_spacing, origin) if np.isfinite(cost) and order else None
+    if got is None:
+        return -1
+    s.track_calls += 1
+    path, ends = got
+    n_path = min(len(path), _TRACK_POINTS)
+    pad = np.zeros((_TRACK_POINTS, 2), np.float32)
+    pad[:n_path] = path[:n_path]
+    pad[n_path:] = path[n_path - 1]
+    gates = np.full(MAX_GOALS + 1, n_path - 1, np.int32)
+    bits = np.zeros(MAX_GOALS + 1, np.int32)
+    gates[: len(order)] = np.minimum(ends, n_path - 1)
+    bits[: len(order)] = 1 << np.asarray(order, np.int32)
+    b = cfg.track
+    parents = np.full(b, node, np.int64)
+    idx, gate = np.zeros(b, np.int32), np.zeros(b, np.int32)
+    reached = np.full(b, int(tree.reached[node]), np.int32)
+    for _ in range(cfg.track_chunks):
+        out = track_batch(s.sdf, su.robot, tree.states[parents], pad, np.int32(n_path), gates,
+                          bits, idx, gate, reached, np.int32(su.full), su.key,
+                          np.uint32(_TRACK_INDEX + s.track_chunks), su.goals, cfg.steer,
+                          cfg.track_steps, cfg.track_ahead)
+        s.track_chunks += 1
+        states, controls, dts, steps, hits, idx, gate, reached = jax.device_get(out)
+        masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
+        ids = tree.add_chains(parents, states, controls, dts, steps, masks)
+        s.extensions += b
+        done = _update(s, ids, masks, steps)
+        if done >= 0:
+            return done
+        live = steps == cfg.track_steps  # ran the whole chunk: still on its way
+        if not live.any():
+            break
+        last = ids[np.arange(b), np.maximum(steps - 1, 0)]
+        parents = np.where(steps > 0, last, parents)
+        # a rollout that stopped stays stopped: its reached mask says "done"
+        reached = np.where(live, reached, su.full).astype(np.int32)
+        idx, gate = np.asarray(idx, np.int32), np.asarray(gate, np.int32)
+    return -1
+
+
+def _record(s: _State, ids: np.ndarray) -> int:
+    """The new node that reached more goals than any node before it (-1: none); updates
+    `track_best`."""
+    new = ids[ids >= 0]
+    if len(new) == 0:
+        return -1
+    counts = np.bitwise_count(s.tree.reached[new])
+    k = int(np.argmax(counts))
+    if counts[k] <= s.track_best:
+        return -1
+    s.track_best = int(counts[k])
+    return int(new[k])
 
 
 def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start_state,
@@ -513,6 +613,10 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     if int(tree.reached[0]) == full:
         return _result(s, node=0)
     s.groups.file(tree, np.array([0]))
+    node = _track(s)
+    if node >= 0:
+        return _result(s, node=node)
+    _record(s, np.arange(1, tree.size))
     # A search still running after a second asks once whether a goal is provably out of
     # reach (world/reach.py, ~10 ms); the fast majority of runs never pays for it.
     check_at = t0 + UNREACHABLE_CHECK_S
@@ -528,6 +632,10 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         node = _update(s, ids, masks, steps)
         if node >= 0:
             return _result(s, node=node)
+        if s.cfg.track > 0 and (record := _record(s, ids)) >= 0:
+            node = _track(s, record)
+            if node >= 0:
+                return _result(s, node=node)
     return _result(s, reason="time_limit")
 
 

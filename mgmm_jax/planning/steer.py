@@ -63,12 +63,15 @@ class SteerConfig:
     reverse: float = 0.0
 
 
-def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, clear):
+def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, clear,
+             slow_at=None):
     """PID on steering angle and on speed. Returns (u f[2], integ f[2], err f[2], dist).
 
     `trig` is (cos, sin) of the heading, computed once per step by the caller; `clear` is
     the state's certified clearance from the last validity check (no extra lookup); `jit`
-    is the extension's (bias, vcap, sign), sign -1 driving backward.
+    is the extension's (bias, vcap, sign), sign -1 driving backward. The speed falls within
+    `cfg.slow_radius` of the target, or of `slow_at` (f[2]) when given (a path tracker's
+    next stop, its target being only a little ahead).
     """
     bias, vcap, sgn = jit
     d = target - s[:2]
@@ -81,7 +84,8 @@ def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, 
     psi_des = jnp.clip(sgn * (alpha + bias), -robot.psi_max, robot.psi_max)
     turn = jnp.maximum(dot / jnp.maximum(dist, 1e-6), 0.15)  # cos(alpha), no trig
     near = jnp.clip(clear / cfg.slow_clearance, cfg.min_speed_frac, 1.0) if cfg.slow_clearance else 1.0
-    v_des = sgn * robot.v_max * vcap * turn * near * jnp.minimum(1.0, dist / cfg.slow_radius)
+    stop = dist if slow_at is None else jnp.sqrt(jnp.sum((slow_at - s[:2]) ** 2))
+    v_des = sgn * robot.v_max * vcap * turn * near * jnp.minimum(1.0, stop / cfg.slow_radius)
     err = jnp.stack([psi_des - s[3], v_des - s[4]])
     integ = integ + err * cfg.dt
     deriv = (err - prev) / cfg.dt
@@ -238,6 +242,106 @@ def steer_iteration(sdf: SdfGrid, robot: Robot, states, targets, key, index, cfg
     alone took ~0.5 ms per iteration on the host)."""
     keys = jax.random.split(jax.random.fold_in(key, index), states.shape[0])
     return steer_batch(sdf, robot, states, targets, keys, cfg, max_steps, goals, signs)
+
+
+TRACK_WINDOW = 8  # path points searched ahead per step for the robot's place on the path
+
+
+def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahead: int, state,
+              path, n_path, gates, gate_bits, idx0, gate0, reached0, full, key, goals):
+    """One path-tracking rollout (pure; vmapped by `track_batch`): the extension's PID
+    drives toward a target that moves along a polyline, `ahead` points beyond the robot's
+    place on it (its nearest point among the next `TRACK_WINDOW`, never going back), and
+    that stops at the next gate (a goal's place on the path) until that goal's square is
+    entered; the robot slows down near the gate, not near its target. It stops before the first step that is not certainly valid, as `steer_one`
+    does, or when every goal of `full` is reached.
+
+    Args:
+        path: f32[N,2] the polyline (its first n_path points; the rest padding).
+        gates: i32[M] the path index of the m-th goal to visit; gate_bits i32[M] its bit
+            (0 for padding: a gate without a bit is passed at once).
+        idx0, gate0: i32[] where on the path and at which gate the rollout resumes;
+            reached0 i32[] the goals its start state has reached; full i32[] every goal.
+        goals: f32[G,4] goal squares (`pad_goals`).
+
+    Returns:
+        states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], hits i32[K] (as
+        `steer_one`), and the resume point: idx i32[], gate i32[], reached i32[].
+    """
+    jit = jitter(cfg, key, jnp.float32(1.0))
+    dt = jnp.float32(cfg.dt)
+    last = n_path - 1
+    n_gates = gates.shape[0]
+
+    def aim(idx, gate):
+        """(the target, the next stop: the gate's point)."""
+        g = jnp.minimum(gate, n_gates - 1)
+        cap = jnp.minimum(jnp.where(gate < n_gates, gates[g], last), last)
+        return path[jnp.minimum(idx + ahead, cap)], path[cap]
+
+    def body(carry, _):
+        s, trig, centers, clear, integ, prev, alive, steps, idx, gate, reached = carry
+        target, stop = aim(idx, gate)
+        u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, jit, clear,
+                                      slow_at=stop)
+        s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
+        trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
+        c_new = circle_centers(robot, s_new, trig0=trig_new)
+        clear_new = _step_clearance(sdf, robot, c_new, centers)
+        ok = (clear_new > 0.0) & alive
+        inside = jnp.all(jnp.abs(s_new[:2] - goals[:, :2]) <= goals[:, 2:] - 1e-4, axis=-1)
+        hit = jnp.where(ok, jnp.sum(inside.astype(jnp.int32) << jnp.arange(goals.shape[0])), 0)
+        reached_n = reached | hit
+        win = jax.lax.dynamic_slice(path, (jnp.clip(idx, 0, path.shape[0] - TRACK_WINDOW), 0),
+                                    (TRACK_WINDOW, 2))
+        base = jnp.clip(idx, 0, path.shape[0] - TRACK_WINDOW)
+        near = base + jnp.argmin(jnp.sum((win - s_new[:2]) ** 2, axis=-1))
+        g = jnp.minimum(gate, n_gates - 1)
+        cap = jnp.where(gate < n_gates, gates[g], last)
+        idx_n = jnp.clip(jnp.maximum(idx, near), 0, jnp.minimum(cap, last))
+        passed = (gate < n_gates) & ((gate_bits[g] == 0) | ((reached_n & gate_bits[g]) != 0))
+        gate_n = gate + passed.astype(jnp.int32)
+        out = (jnp.where(ok, s_new, s), jnp.where(ok, u, 0.0), jnp.where(ok, dt, 0.0), hit)
+        carry = (
+            jnp.where(ok, s_new, s),
+            (jnp.where(ok, trig_new[0], trig[0]), jnp.where(ok, trig_new[1], trig[1])),
+            jnp.where(ok, c_new, centers),
+            jnp.where(ok, clear_new, clear),
+            jnp.where(ok, integ_n, integ),
+            jnp.where(ok, err, prev),
+            ok & ((reached_n & full) != full),
+            steps + ok.astype(jnp.int32),
+            jnp.where(ok, idx_n, idx),
+            jnp.where(ok, gate_n, gate),
+            jnp.where(ok, reached_n, reached),
+        )
+        return carry, out
+
+    trig0 = (jnp.cos(state[2]), jnp.sin(state[2]))
+    zero = jnp.zeros(2, state.dtype)
+    c0 = circle_centers(robot, state, trig0=trig0)
+    clear0 = _step_clearance(sdf, robot, c0, c0)
+    target0, stop0 = aim(idx0, gate0)
+    _, _, err0, _ = _control(robot, cfg, state, trig0, target0, zero, zero, jit, clear0,
+                             slow_at=stop0)
+    init = (state, trig0, c0, clear0, zero, err0, (reached0 & full) != full, jnp.int32(0),
+            idx0, gate0, reached0)
+    carry, (states, controls, dts, hits) = jax.lax.scan(body, init, None, length=max_steps)
+    states = jnp.concatenate([state[None], states], axis=0)
+    return states, controls, dts, carry[7], hits, carry[8], carry[9], carry[10]
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "max_steps", "ahead"))
+def track_batch(sdf: SdfGrid, robot: Robot, states, path, n_path, gates, gate_bits, idx,
+                gate, reached, full, key, index, goals, cfg: SteerConfig, max_steps: int,
+                ahead: int):
+    """`track_one` over B rollouts of one path: states f32[B,dx], idx / gate / reached
+    i32[B] (each rollout's resume point); the keys are split from `fold_in(key, index)`
+    (jitted)."""
+    keys = jax.random.split(jax.random.fold_in(key, index), states.shape[0])
+    fn = functools.partial(track_one, sdf, robot, cfg, max_steps, ahead)
+    return jax.vmap(fn, in_axes=(0, None, None, None, None, 0, 0, 0, None, 0, None))(
+        states, path, n_path, gates, gate_bits, idx, gate, reached, full, keys, goals)
 
 
 def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps: int = 40,

@@ -1,0 +1,143 @@
+"""Tour rollouts (`SearchConfig.track`): the path-tracking kernel `track_batch` and the
+search that starts with it. MGMM's search uses them along the retrieved paths."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from test_search import StraightLineGuide, _solution
+
+import mgmm_jax as mg
+from mgmm_jax.memory.guide import _clear_paths
+from mgmm_jax.planning.extend import device_key
+from mgmm_jax.planning.roadmap import resample_legs
+from mgmm_jax.planning.search import SearchConfig, grouped_search
+from mgmm_jax.planning.solution import verify
+from mgmm_jax.planning.steer import MAX_GOALS, SteerConfig, pad_goals, track_batch
+from mgmm_jax.world.scene import Box
+from mgmm_jax.world.sdf import certified_valid, scene_sdf
+
+N = 512  # path points (the search pads to 2048; any width works)
+
+
+class TourLineGuide(StraightLineGuide):
+    """The straight-line guide with a `tour_path`: straight legs between the goal centres."""
+
+    def tour_path(self, order, spacing=0.5, origin=-1):
+        pts = np.concatenate([self.start[None], self.goals])
+        legs, prev = [], origin + 1
+        for g in order:
+            legs.append(np.stack([pts[prev], pts[g + 1]]))
+            prev = g + 1
+        return resample_legs(legs, spacing)
+
+    def __init__(self, scene, **kw):
+        super().__init__(scene, **kw)
+        self.start = np.asarray(scene.start[:2], np.float64)
+
+
+@pytest.fixture(scope="module")
+def empty(example_scenes):
+    """random-4-000 without its obstacles: the start (25, 42.5) facing +x, goals at
+    (25, 7.5), (7.5, 25) and (42.5, 25)."""
+    s = example_scenes["random-4-000"]
+    return dataclasses.replace(s, name="empty-4", obstacles=())
+
+
+def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None):
+    robot = mg.make_robot("car")
+    state = robot.start_state(scene.start).astype(np.float32) if start is None else start
+    pad = np.repeat(path[-1:], N, axis=0).astype(np.float32)
+    pad[: len(path)] = path
+    gates = np.full(MAX_GOALS + 1, len(path) - 1, np.int32)
+    bits = np.zeros(MAX_GOALS + 1, np.int32)
+    gates[: len(order)], bits[: len(order)] = ends, 1 << np.asarray(order, np.int32)
+    full = (1 << scene.n_goals) - 1
+    zeros = np.zeros(b, np.int32)
+    out = track_batch(scene_sdf(scene), robot.to_device(), np.repeat(state[None], b, 0), pad,
+                      np.int32(len(path)), gates, bits, zeros, zeros, zeros, np.int32(full),
+                      device_key(0), np.uint32(0), pad_goals(scene.goals), SteerConfig(),
+                      steps, ahead)
+    names = ("states", "controls", "dt", "steps", "hits", "idx", "gate", "reached")
+    return robot, dict(zip(names, jax.device_get(out)))
+
+
+def test_a_rollout_follows_the_path_through_its_goals_in_order(empty):
+    order = [1, 0, 2]
+    pts = np.concatenate([empty.start[None, :2], empty.goals[:, :2]])
+    path, ends = resample_legs([pts[[0, 2]], pts[[2, 1]], pts[[1, 3]]], 0.5)
+    robot, out = _rollouts(empty, path, order, ends, steps=1024)
+    full = (1 << empty.n_goals) - 1
+    assert np.all(out["reached"] == full)
+    for b in range(len(out["steps"])):
+        k = int(out["steps"][b])
+        first = [int(np.argmax((out["hits"][b, :k] >> g) & 1)) for g in order]
+        assert first == sorted(first)  # goal 1, then 0, then 2
+        xy = out["states"][b, : k + 1, :2]
+        # it stays near the path: within a couple of metres of its nearest point
+        d = np.linalg.norm(xy[:, None] - path[None], axis=-1).min(axis=1)
+        assert d.max() < 3.0
+        assert int(out["steps"][b]) < 1024  # it stopped once every goal was reached
+
+
+def test_a_rollout_stops_before_a_wall_with_a_valid_prefix(empty):
+    wall = Box(np.array([25.0, 25.0]), np.array([8.0, 0.3]))  # across the start -> goal 0 line
+    scene = dataclasses.replace(empty, obstacles=(wall,))
+    pts = np.concatenate([scene.start[None, :2], scene.goals[:, :2]])
+    path, ends = resample_legs([pts[[0, 1]]], 0.5)
+    robot, out = _rollouts(scene, path, [0], ends)
+    assert np.all(out["reached"] == 0)
+    sdf = scene_sdf(scene)
+    for b in range(len(out["steps"])):
+        k = int(out["steps"][b])
+        assert 0 < k < 512
+        assert np.all(certified_valid(sdf, robot, out["states"][b, : k + 1]))
+        assert out["states"][b, k, 1] > 25.0  # it stopped on the start's side of the wall
+
+
+def test_search_solved_by_its_first_rollouts(empty):
+    """On the empty scene the rollouts along the tour reach every goal: the search returns
+    before its first iteration, with a solution the referee accepts."""
+    robot = mg.make_robot("car")
+    cfg = SearchConfig(track=4, track_ahead=3)
+    res = grouped_search(empty, scene_sdf(empty), robot, TourLineGuide(empty),
+                         robot.start_state(empty.start), seed=0, time_limit=60.0, cfg=cfg)
+    assert res.solved and res.iterations == 0
+    check = verify(empty, _solution(empty, robot, res), robot)
+    assert check.ok, check.reason
+    # without rollouts the same search needs iterations
+    res0 = grouped_search(empty, scene_sdf(empty), robot, TourLineGuide(empty),
+                          robot.start_state(empty.start), seed=0, time_limit=60.0,
+                          cfg=SearchConfig())
+    assert res0.solved and res0.iterations > 0
+
+
+def test_rollouts_resume_after_a_wall_and_the_search_still_solves(example_scenes):
+    """Straight legs run into the obstacles of random-4-000: the rollouts stop, the search
+    goes on from the tree they left (and starts new ones at each new goal) and solves."""
+    scene = example_scenes["random-4-000"]
+    robot = mg.make_robot("car")
+    cfg = SearchConfig(track=4, track_ahead=3)
+    res = grouped_search(scene, scene_sdf(scene), robot, TourLineGuide(scene),
+                         robot.start_state(scene.start), seed=0, time_limit=120.0, cfg=cfg)
+    assert res.solved, res.reason
+    check = verify(scene, _solution(scene, robot, res), robot)
+    assert check.ok, check.reason
+    again = grouped_search(scene, scene_sdf(scene), robot, TourLineGuide(scene),
+                           robot.start_state(scene.start), seed=0, time_limit=120.0, cfg=cfg)
+    assert again.node == res.node and again.tree.size == res.tree.size  # one seed, one run
+
+
+def test_only_clear_retrieved_paths_lead_the_rollouts(empty):
+    """`_clear_paths` keeps a path whose every point clears the car's half-width on the SDF
+    grid, and drops one through a wall."""
+    wall = Box(np.array([25.0, 25.0]), np.array([8.0, 0.3]))
+    scene = dataclasses.replace(empty, obstacles=(wall,))
+    robot, sdf = mg.make_robot("car"), scene_sdf(scene)
+    through = np.array([[25.0, 42.5], [25.0, 7.5]])
+    around = np.array([[25.0, 42.5], [38.0, 30.0], [38.0, 20.0], [25.0, 7.5]])
+    kept = _clear_paths(sdf, robot, {(0, 1): through, (0, 2): around})
+    assert list(kept) == [(0, 2)]
