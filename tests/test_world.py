@@ -191,6 +191,20 @@ def test_sdf_values_at_hand_computed_nodes():
     assert np.all(got[out] - np.minimum(d_true[out], BAND) <= grid_error(0.05))
 
 
+def test_sdf_sign_is_the_host_scanline_on_the_example_scenes(example_scenes):
+    """The device-side sign (crossings scattered and summed along the rows) is the host
+    scanline's inside test at every node off the boundary, overlapping obstacles included."""
+    from mgmm_jax.world.sdf import _inside_polygons, grid_geometry
+
+    for scene in example_scenes.values():
+        vals = np.asarray(build_sdf(scene, cell=0.05).values)
+        origin, shape = grid_geometry(scene.bounds, 0.05)
+        inside = _inside_polygons(scene, origin, 0.05, shape)
+        off = np.abs(vals) > 1e-6
+        np.testing.assert_array_equal(vals[off] < 0, inside[off], err_msg=scene.name)
+        assert inside.any() and not inside.all()
+
+
 def test_empty_scene_sdf():
     data = base_scene_json()
     data["obstacles"] = []

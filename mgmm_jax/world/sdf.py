@@ -16,7 +16,8 @@ bounds are tested analytically.
 How it is computed: the (tile, segment) pairs whose 8 x 8-node tile lies within BAND of the
 segment are evaluated by one jitted kernel in fixed chunks of `PAIR_CHUNK` pairs (one
 compiled shape for every scene) and scatter-min'ed into the tiles; the sign comes
-from one scanline pass over all polygons. Measured on published 16-point scenes at h = 0.05
+from one scanline pass over all polygons (the host finds where each edge crosses each grid
+row; a kernel scatters the crossings and sums them along the rows, `_finish`). Measured on published 16-point scenes at h = 0.05
 (1088^2 nodes): 21-30 ms per scene, storage the dearest (2356 segments).
 
 Why not rasterize + `scipy.ndimage.distance_transform_edt`: measured on a curve-16 scene it
@@ -149,8 +150,9 @@ def _tile_sq_distances(tile_xy, segs, tile_id, cell, acc):
     return acc.at[tile_id].min(e2)
 
 
-def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
-    """bool[H,W]: node inside some polygon, by one scanline pass over all polygons.
+def _crossings(scene: Scene, origin, cell: float, shape):
+    """The scanline crossings of all polygon edges: (flat index row * (W + 1) + column
+    i64[N], sign +1 / -1 f32[N]).
 
     Every polygon is taken counter-clockwise, so along a grid row the signed edge crossings
     (+1 down, -1 up) sum, left to right, to the number of polygons containing the node;
@@ -174,17 +176,46 @@ def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
         xc = a[edge, 0] + (yr - ya) * (b[edge, 0] - a[edge, 0]) / (yb - ya)
         rows.append(row)
         cols.append(np.clip(np.ceil((xc - origin[0]) / cell).astype(np.int64), 0, w))
-        signs.append(np.where(yb < ya, 1, -1))
+        signs.append(np.where(yb < ya, 1.0, -1.0))
     if not rows:
-        return np.zeros((h, w), dtype=bool)
-    row, col, sign = np.concatenate(rows), np.concatenate(cols), np.concatenate(signs)
-    toggles = np.bincount(row * (w + 1) + col, weights=sign, minlength=h * (w + 1))
-    depth = np.cumsum(toggles.reshape(h, w + 1)[:, :w], axis=1)
-    return depth > 0.5
+        return np.zeros(0, np.int64), np.zeros(0, np.float32)
+    row, col = np.concatenate(rows), np.concatenate(cols)
+    return row * (w + 1) + col, np.concatenate(signs).astype(np.float32)
 
 
-def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> np.ndarray:
-    """Exact signed distance to the obstacles at the grid nodes, clamped: f32[H,W]."""
+def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
+    """bool[H,W]: node inside some polygon (the host reference of `_finish`'s sign)."""
+    h, w = shape
+    idx, sign = _crossings(scene, origin, cell, shape)
+    toggles = np.bincount(idx, weights=sign, minlength=h * (w + 1))
+    return np.cumsum(toggles.reshape(h, w + 1)[:, :w], axis=1) > 0.5
+
+
+CROSS_CHUNK = 32768  # scanline crossings per scatter call: one compiled shape
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _add_crossings(toggles, idx, sign):
+    """Scatter-add one chunk of crossings (padding: the last, unused bin) in place."""
+    return toggles.at[idx].add(sign)
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def _finish(acc, toggles, shape):
+    """f32[H,W] signed distance from the per-tile squared distances and the crossings."""
+    h, w = shape
+    tx, ty = w // _TILE, h // _TILE
+    dist = jnp.sqrt(acc[: tx * ty]).reshape(ty, tx, _TILE, _TILE).transpose(0, 2, 1, 3)
+    dist = dist.reshape(h, w)
+    # associative_scan, not cumsum: 3.3 ms against 8.4 ms for 1088 x 1089 on this CPU
+    depth = jax.lax.associative_scan(jnp.add, toggles[: h * (w + 1)].reshape(h, w + 1)[:, :w],
+                                     axis=1)
+    return jnp.where(depth > 0.5, -dist, dist)
+
+
+def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> jax.Array:
+    """Exact signed distance to the obstacles at the grid nodes, clamped: f32[H,W] (a
+    device array: the distances, their sign and the tile layout are made by kernels)."""
     h, w = shape
     tx, ty = w // _TILE, h // _TILE
     n_tiles = tx * ty
@@ -200,20 +231,32 @@ def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> np.nd
     seg_arr[: len(seg)] = segs[seg] - origin  # local coordinates keep float32 precise
     tile_xy = np.zeros((n, 2), dtype=np.float32)
     tile_xy[: len(tile)] = np.stack([tile % tx, tile // tx], axis=1) * (_TILE * cell)
-    acc = jnp.asarray(np.full((n_tiles + 1, _TILE * _TILE), BAND * BAND, dtype=np.float32))
+    acc = jnp.full((n_tiles + 1, _TILE * _TILE), BAND * BAND, dtype=jnp.float32)
     c = jnp.float32(cell)
     for a in range(0, n, PAIR_CHUNK):
         b = a + PAIR_CHUNK
         acc = _tile_sq_distances(tile_xy[a:b], seg_arr[a:b], tile_id[a:b], c, acc)
-    dist = np.sqrt(np.asarray(acc)[:n_tiles]).reshape(ty, tx, _TILE, _TILE).transpose(0, 2, 1, 3)
-    dist = dist.reshape(h, w)
-    signed = np.where(_inside_polygons(scene, origin, cell, shape), -dist, dist)
-    for cx, cy, r in scene.circles:
-        gx = origin[0] + cell * np.arange(w)
-        gy = origin[1] + cell * np.arange(h)
-        e = np.clip(np.hypot(gx[None, :] - cx, gy[:, None] - cy) - r, -BAND, BAND)
-        np.minimum(signed, e, out=signed)
-    return signed.astype(np.float32)
+    # The sign: scanline crossings scattered on the device, in chunks of one size too.
+    idx, sign = _crossings(scene, origin, cell, shape)
+    m = max(-(-len(idx) // CROSS_CHUNK), 1) * CROSS_CHUNK
+    idx_p = np.full(m, h * (w + 1), dtype=np.int32)
+    idx_p[: len(idx)] = idx
+    sign_p = np.zeros(m, dtype=np.float32)
+    sign_p[: len(sign)] = sign
+    toggles = jnp.zeros(h * (w + 1) + 1, jnp.float32)
+    for a in range(0, m, CROSS_CHUNK):
+        b = a + CROSS_CHUNK
+        toggles = _add_crossings(toggles, idx_p[a:b], sign_p[a:b])
+    signed = _finish(acc, toggles, (h, w))
+    if len(scene.circles):
+        signed = np.array(signed)
+        for cx, cy, r in scene.circles:
+            gx = origin[0] + cell * np.arange(w)
+            gy = origin[1] + cell * np.arange(h)
+            e = np.clip(np.hypot(gx[None, :] - cx, gy[:, None] - cy) - r, -BAND, BAND)
+            np.minimum(signed, e, out=signed)
+        signed = jnp.asarray(signed.astype(np.float32))
+    return signed
 
 
 def build_sdf(scene: Scene, cell: float = DEFAULT_CELL) -> SdfGrid:
@@ -221,7 +264,7 @@ def build_sdf(scene: Scene, cell: float = DEFAULT_CELL) -> SdfGrid:
     origin, shape = grid_geometry(scene.bounds, cell)
     values = distance_grid(scene, origin, cell, shape)
     return SdfGrid(
-        values=jnp.asarray(values),
+        values=values,
         origin=jnp.asarray(origin, dtype=jnp.float32),
         cell=jnp.asarray(cell, dtype=jnp.float32),
         error=jnp.asarray(grid_error(cell), dtype=jnp.float32),
