@@ -26,11 +26,12 @@ N = 512  # path points (the search pads to 2048; any width works)
 class TourLineGuide(StraightLineGuide):
     """The straight-line guide with a `tour_path`: straight legs between the goal centres."""
 
-    def tour_path(self, order, spacing=0.5, origin=-1):
+    def tour_path(self, order, spacing=0.5, origin=-1, region=None):
         pts = np.concatenate([self.start[None], self.goals])
         legs, prev = [], origin + 1
-        for g in order:
-            legs.append(np.stack([pts[prev], pts[g + 1]]))
+        for k, g in enumerate(order):
+            a = self.centres[region] if region is not None and k == 0 else pts[prev]
+            legs.append(np.stack([a, pts[g + 1]]))
             prev = g + 1
         return resample_legs(legs, spacing)
 
@@ -129,6 +130,34 @@ def test_rollouts_resume_after_a_wall_and_the_search_still_solves(example_scenes
     again = grouped_search(scene, scene_sdf(scene), robot, TourLineGuide(scene),
                            robot.start_state(scene.start), seed=0, time_limit=120.0, cfg=cfg)
     assert again.node == res.node and again.tree.size == res.tree.size  # one seed, one run
+
+
+def test_rollouts_retried_from_the_front(example_scenes, monkeypatch):
+    """With `track_retry` the search also starts rollouts from its front (a node with the
+    most goals, not in a goal) after that many iterations without a new goal: their path
+    starts at the node's region, and the search still solves and verifies."""
+    import mgmm_jax.planning.search as search
+
+    scene = example_scenes["random-4-000"]
+    robot = mg.make_robot("car")
+    starts = []
+    real = search._track
+
+    def spy(s, node=0):
+        starts.append(node)
+        return real(s, node)
+
+    monkeypatch.setattr(search, "_track", spy)
+    guide = TourLineGuide(scene)
+    cfg = SearchConfig(track=4, track_ahead=3, track_retry=2)
+    res = grouped_search(scene, scene_sdf(scene), robot, guide, robot.start_state(scene.start),
+                         seed=0, time_limit=120.0, cfg=cfg)
+    assert res.solved, res.reason
+    assert verify(scene, _solution(scene, robot, res), robot).ok
+    xy = res.tree.states[np.asarray(starts[1:], np.int64), :2]
+    in_goal = np.all(np.abs(xy[:, None] - scene.goals[None, :, :2]) <= scene.goals[None, :, 2:],
+                     axis=-1).any(axis=1)
+    assert len(starts) > 1 and not in_goal.all()  # some started away from every goal
 
 
 def test_only_clear_retrieved_paths_lead_the_rollouts(empty):

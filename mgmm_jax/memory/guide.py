@@ -80,12 +80,14 @@ class MapConfig:
             top-2 0.145 s, top-1 0.149 s (one unsolved), DROMOS 0.195 s; none cut. Where
             the map is cut, the stand-in path crosses obstacles and misleads the tree.
         max_paths: paths in all beyond which each pair gets fewer than `paths`, but never
-            fewer than 2: min(paths, max(2, max_paths // pairs)), so 4-point scenes keep 5
-            per pair and 9- and 16-point ones the best 2 (the retrieval orders them by their
-            check in the scene). At 5 per pair a 16-point map cost as much as DROMOS's
-            roadmap (0.13 s); with the best 2, random-16 / maze-9 (published 100-109,
-            loaded VM): wall 0.386 / 0.299 s against 0.470 / 0.347 s, lengths within 1.5 %.
-            With 1, the map of the example storage-9-156 was cut.
+            fewer than `min_paths`: min(paths, max(min_paths, max_paths // pairs)), so
+            4-point scenes keep 5 per pair and 9- and 16-point ones the best 2 (the
+            retrieval orders them by their check in the scene). At 5 per pair a 16-point
+            map cost as much as DROMOS's roadmap (0.13 s); with the best 2, random-16 /
+            maze-9 (published 100-109, loaded VM): wall 0.386 / 0.299 s against 0.470 /
+            0.347 s, lengths within 1.5 %. With 1, the map of the example storage-9-156
+            was cut; with the tour rollouts and the fill (generated storage-16 scenes,
+            seeds 5000-5007): map 0.050 s against 0.064 s, but search 0.195 against 0.176 s.
         spacing: m between the points of a resampled retrieved path.
         every: sample around every `every`-th point.
         tries: positions drawn per sampled point; keep: at most this many valid ones kept.
@@ -106,6 +108,7 @@ class MapConfig:
 
     paths: int = 5
     max_paths: int = 128
+    min_paths: int = 2
     spacing: float = 1.0
     every: int = 2
     tries: int = 10
@@ -251,12 +254,15 @@ def _resample_with_heading(xy: np.ndarray, spacing: float):
     return xy[idx] + frac * seg[idx], np.arctan2(seg[idx, 1], seg[idx, 0])
 
 
-def _resample_many(paths: list, step: float):
+def _resample_many(paths: list, step: float, owners: bool = False):
     """(f64[n,2] points every `step` m along each polyline, from its start; f64[n] the
-    heading of the segment each lies on), all polylines at once."""
-    paths = [np.asarray(p, np.float64).reshape(-1, 2) for p in paths if len(p) >= 2]
+    heading of the segment each lies on; with `owners`, i64[n] the index in `paths` of the
+    polyline each lies on), all polylines at once (polylines of < 2 points give none)."""
+    index = np.array([k for k, p in enumerate(paths) if len(p) >= 2], np.int64)
+    paths = [np.asarray(paths[k], np.float64).reshape(-1, 2) for k in index]
     if not paths:
-        return np.zeros((0, 2)), np.zeros(0)
+        empty = (np.zeros((0, 2)), np.zeros(0))
+        return (*empty, np.zeros(0, np.int64)) if owners else empty
     xy = np.concatenate(paths)
     pid = np.repeat(np.arange(len(paths)), [len(p) for p in paths])
     a, b = xy[:-1], xy[1:]
@@ -265,7 +271,8 @@ def _resample_many(paths: list, step: float):
     keep = (pid[:-1] == pid[1:]) & (ln > 1e-9)
     a, seg, ln, spid = a[keep], seg[keep], ln[keep], pid[:-1][keep]
     if len(ln) == 0:
-        return np.zeros((0, 2)), np.zeros(0)
+        empty = (np.zeros((0, 2)), np.zeros(0))
+        return (*empty, np.zeros(0, np.int64)) if owners else empty
     cum = np.concatenate([[0.0], np.cumsum(ln)])  # global arclength at each segment start
     n_paths = len(paths)
     first = np.searchsorted(spid, np.arange(n_paths), side="left")
@@ -279,7 +286,8 @@ def _resample_many(paths: list, step: float):
     g = cum[first[owner]] + local
     idx = np.clip(np.searchsorted(cum, g, side="right") - 1, first[owner], last[owner])
     frac = np.clip((g - cum[idx]) / ln[idx], 0.0, 1.0)[:, None]
-    return a[idx] + frac * seg[idx], np.arctan2(seg[idx, 1], seg[idx, 0])
+    out = a[idx] + frac * seg[idx], np.arctan2(seg[idx, 1], seg[idx, 0])
+    return (*out, index[owner]) if owners else out
 
 
 def _needed_pairs(n_points: int) -> np.ndarray:
@@ -339,7 +347,7 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
     order = pred.memory.match(scene)
     n_pts = len(order)
     need = _needed_pairs(n_pts)
-    per_pair = min(cfg.paths, max(2, cfg.max_paths // max(len(need), 1)))
+    per_pair = min(cfg.paths, max(cfg.min_paths, cfg.max_paths // max(len(need), 1)))
     paths = []
     tops = {}
     for i, j in need.tolist():
@@ -424,12 +432,10 @@ def _clear_paths(sdf: SdfGrid, robot: Robot, paths: dict, step: float = 0.25) ->
     if not paths:
         return {}
     keys = list(paths)
-    pts, owner = [], []
-    for n, key in enumerate(keys):
-        p, _ = _resample_with_heading(paths[key], step)
-        pts.append(p)
-        owner.append(np.full(len(p), n))
-    pts, owner = np.concatenate(pts), np.concatenate(owner)
+    pts, _, owner = _resample_many([paths[k] for k in keys], step, owners=True)
+    ends = np.concatenate([np.asarray(paths[k], np.float64).reshape(-1, 2)[-1:] for k in keys])
+    pts = np.concatenate([pts, ends])  # each polyline's last point too
+    owner = np.concatenate([owner, np.arange(len(keys))])
     values = np.asarray(sdf.values)
     h, w = values.shape
     g = (pts - np.asarray(sdf.origin, np.float64)) / float(sdf.cell)
@@ -469,17 +475,19 @@ class MemoryGuide(RoadmapGuide):
     def goal_distances(self) -> np.ndarray:
         return self.map.costs.copy()
 
-    def tour_path(self, order, spacing: float = 0.5, origin: int = -1):
+    def tour_path(self, order, spacing: float = 0.5, origin: int = -1,
+                  region: int | None = None):
         """The tour's path for the search's rollouts: per leg the retrieved top-1 path where
         it clears the SDF grid (`MotionMap.top`: driven by the robot in a past scene, so
-        smoother than the map's), else the map's path (`RoadmapGuide.tour_path`)."""
+        smoother than the map's), else the map's path (`RoadmapGuide.tour_path`; always the
+        map's for a first leg from a region)."""
         pts = np.concatenate([self.rm.xy[self.rm.start_vertex][None],
                               self.rm.xy[self.rm.goal_vertex]])
         legs, prev = [], origin + 1
-        for g in order:
-            p = self.map.top.get((prev, g + 1))
+        for k, g in enumerate(order):
+            p = self.map.top.get((prev, g + 1)) if region is None or k else None
             if p is None:
-                leg = self._leg(prev, g)
+                leg = self._leg(prev, g, region if k == 0 else None)
                 if leg is None:
                     return None
             else:

@@ -281,25 +281,28 @@ class RoadmapGuide:
     def waypoint(self, region, goal) -> np.ndarray:
         return self.rm.xy[self._wp[goal, region]]
 
-    def tour_path(self, order, spacing: float = 0.5, origin: int = -1):
-        """The roadmap's path from the start (origin -1) or goal `origin` through the goals
-        in `order`, for the search's tour rollouts (`SearchConfig.track`): (f64[n,2] points
-        every `spacing` m, i64[len(order)] the index of each goal's centre on it), or None
-        where the roadmap does not connect two consecutive points of the tour."""
+    def tour_path(self, order, spacing: float = 0.5, origin: int = -1,
+                  region: int | None = None):
+        """The roadmap's path through the goals in `order` from the start (origin -1), from
+        goal `origin`, or from region (vertex) `region` when one is given, for the search's
+        tour rollouts (`SearchConfig.track`): (f64[n,2] points every `spacing` m,
+        i64[len(order)] the index of each goal's centre on it), or None where the roadmap
+        does not connect two consecutive points of the tour."""
         legs, prev = [], origin + 1
-        for g in order:
-            leg = self._leg(prev, g)
+        for k, g in enumerate(order):
+            leg = self._leg(prev, g, region if k == 0 else None)
             if leg is None:
                 return None
             legs.append(leg)
             prev = g + 1
         return resample_legs(legs, spacing)
 
-    def _leg(self, point: int, goal: int):
-        """f64[n,2] the roadmap path from scene point `point` (0 = start, 1+g = goal g) to
-        goal `goal`, or None where they are not connected."""
+    def _leg(self, point: int, goal: int, vertex: int | None = None):
+        """f64[n,2] the roadmap path from scene point `point` (0 = start, 1+g = goal g), or
+        from `vertex` when given, to goal `goal`; None where they are not connected."""
         rm = self.rm
-        v = rm.start_vertex if point == 0 else rm.goal_vertex[point - 1]
+        v = vertex if vertex is not None else (
+            rm.start_vertex if point == 0 else rm.goal_vertex[point - 1])
         if not np.isfinite(rm.dist[goal, v]):
             return None
         return rm.xy[rm.path(v, goal)]

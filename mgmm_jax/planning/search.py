@@ -95,9 +95,10 @@ class Guide(Protocol):
         """f64[G, G]: the guide's cost from goal i to goal j (finite; the diagonal 0), the
         input of the exact tour table (`planning/tours.py`). Called once per search."""
 
-    # Optional: tour_path(order) -> (f64[n,2] a path from the start through the goals in
-    # `order`, i64[len(order)] each goal's index on it) or None, for `SearchConfig.track`
-    # (RoadmapGuide has one).
+    # Optional, for `SearchConfig.track`: tour_path(order, spacing, origin=-1, region=None)
+    # -> (f64[n,2] a path through the goals in `order` from the start (origin -1), from
+    # goal `origin`, or from region `region`, i64[len(order)] each goal's index on it), or
+    # None (RoadmapGuide has one; tests/test_track.py a straight-line one).
 
     def waypoint(self, region, goal) -> np.ndarray:
         """The point to steer toward from `region` on the way to `goal`: a few metres ahead
@@ -146,6 +147,9 @@ class SearchConfig:
             (`planning.steer.track_batch`), in up to `track_chunks` kernel calls of
             `track_steps` steps; their steps join the tree (and its groups) like an
             extension's, and a rollout that reaches every goal solves the search at once.
+            They start again from every node that reaches more goals than any before it
+            (from the goal it reached) and, after `track_retry` iterations without one
+            (0: never), from the new node with the most goals and the cheapest tour left.
     """
 
     batch: int = 64
@@ -170,6 +174,7 @@ class SearchConfig:
     track_chunks: int = 8
     track_ahead: int = 6
     track_spacing: float = 0.5
+    track_retry: int = 0
 
 
 @dataclasses.dataclass
@@ -335,6 +340,7 @@ class _State:
     best_goals: int = 0  # the most goals any node has reached so far
     track_best: int = 0  # ... as the tour rollouts' trigger counts it (every robot)
     track_calls: int = 0  # tour rollouts started
+    track_it: int = 0  # the iteration of the last ones
     track_chunks: int = 0  # their kernel calls
     last_gain_it: int = 0  # the iteration that set best_goals (or ended a rescue)
 
@@ -515,16 +521,15 @@ def _track(s: _State, node: int = 0) -> int:
     xy = tree.states[node : node + 1, :2].astype(np.float64)
     region = int(s.guide.region(xy)[0])
     unreached = su.full & ~int(tree.reached[node])
-    origin = -1
-    if node:  # it stands in the goal it reached last: the path starts at that goal
+    origin, start = -1, None
+    if node:  # in the goal it reached last, the path starts there; elsewhere at its region
         inside = np.all(np.abs(xy - s.scene.goals[:, :2]) <= s.scene.goals[:, 2:], axis=1)
         hits = np.flatnonzero(inside & ((int(tree.reached[node]) >> np.arange(s.scene.n_goals)) & 1
                                         ).astype(bool))
-        if len(hits) == 0:
-            return -1
-        origin = int(hits[0])
+        origin, start = (int(hits[0]), None) if len(hits) else (-1, region)
     order, cost = s.groups.tours.tour(s.guide.start_costs(region), unreached)
-    got = tour_path(order, cfg.track_spacing, origin) if np.isfinite(cost) and order else None
+    got = (tour_path(order, cfg.track_spacing, origin, start) if np.isfinite(cost) and order
+           else None)
     if got is None:
         return -1
     s.track_calls += 1
@@ -563,6 +568,19 @@ def _track(s: _State, node: int = 0) -> int:
         reached = np.where(live, reached, su.full).astype(np.int32)
         idx, gate = np.asarray(idx, np.int32), np.asarray(gate, np.int32)
     return -1
+
+
+def _front(s: _State, ids: np.ndarray) -> int:
+    """Of the new nodes with the most goals yet, the one whose tour of the rest is the
+    cheapest by the guide (-1: no new node has that many)."""
+    new = ids[ids >= 0]
+    new = new[np.bitwise_count(s.tree.reached[new]) >= s.track_best]
+    if len(new) == 0:
+        return -1
+    regions = s.guide.region(s.tree.states[new, :2].astype(np.float64))
+    cost = s.groups.tours.costs(s.guide.start_costs(regions),
+                                s.setup.full & ~s.tree.reached[new])
+    return int(new[int(np.argmin(cost))])
 
 
 def _record(s: _State, ids: np.ndarray) -> int:
@@ -632,10 +650,15 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         node = _update(s, ids, masks, steps)
         if node >= 0:
             return _result(s, node=node)
-        if s.cfg.track > 0 and (record := _record(s, ids)) >= 0:
-            node = _track(s, record)
-            if node >= 0:
-                return _result(s, node=node)
+        if s.cfg.track > 0:
+            record = _record(s, ids)
+            if record < 0 and s.cfg.track_retry and s.it - s.track_it >= s.cfg.track_retry:
+                record = _front(s, ids)
+            if record >= 0:
+                s.track_it = s.it
+                node = _track(s, record)
+                if node >= 0:
+                    return _result(s, node=node)
     return _result(s, reason="time_limit")
 
 

@@ -262,7 +262,8 @@ def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> jax.A
 def build_sdf(scene: Scene, cell: float = DEFAULT_CELL) -> SdfGrid:
     """The signed-distance grid of `scene` (host numpy, once per scene)."""
     origin, shape = grid_geometry(scene.bounds, cell)
-    values = distance_grid(scene, origin, cell, shape)
+    # Wait for the kernels: the grid's time is the SDF stage's, not its first reader's.
+    values = distance_grid(scene, origin, cell, shape).block_until_ready()
     return SdfGrid(
         values=values,
         origin=jnp.asarray(origin, dtype=jnp.float32),
