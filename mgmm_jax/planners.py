@@ -6,7 +6,9 @@
                       kinodynamic RRT to each in turn (planning/rrt.py); `SequentialRRTConfig`
     mgmm            = the motion memory's prediction for every pair (CallMMemory), a motion
                       map around the retrieved paths (GenerateMotionMap) and the same grouped
-                      search with a `MemoryGuide` (memory/guide.py); `MgmmConfig`, or
+                      search with a `MemoryGuide` (memory/guide.py), which first drives
+                      rollouts along the retrieved paths of its tour (`SearchConfig.track`);
+                      `MgmmConfig`, or
                       `plan(..., memory=)`: a Memory, a bundle path, or None for the shipped
                       memory of the scene's cell
 
@@ -107,7 +109,8 @@ MGMM_SEARCH = SearchConfig(track=4, track_ahead=3, track_retry=10)
 class MgmmConfig:
     """MGMM: the motion memory (a `Memory`, a bundle path, or None for the shipped bundle of
     the scene's cell), the retrieved paths per pair (k), the motion map, the guide's
-    waypoint lookahead (m) and the grouped search (the same as DROMOS's)."""
+    waypoint lookahead (m) and the grouped search (DROMOS's, with tour rollouts along the
+    retrieved paths: `MGMM_SEARCH`)."""
 
     memory: object = None
     k: int = 5

@@ -366,3 +366,22 @@ def test_every_shipped_memory_loads_and_predicts(cell):
     off = ~np.eye(p, dtype=bool)
     assert np.all(np.isfinite(pred.distances)) and np.all(pred.distances[off] > 0)
     assert all(pred.paths(a, b) for a, b in mem.pairs)
+
+
+def test_overlapping_paths_are_sampled_once():
+    """Above `dedupe_paths` paths the map tries positions around one path point per
+    `dedupe` square: 300 copies of one path cost what one does; below it, every copy."""
+    from mgmm_jax.memory.guide import _sample_around
+
+    scene = mg.load_scene(RANDOM4)
+    robot, sdf = mg.make_robot("car"), scene_sdf(scene)
+    line = np.array([[5.0, 2.0], [45.0, 2.0]])
+    cfg = MapConfig()
+    _, one = _sample_around(sdf, robot, [line], np.random.default_rng(0), cfg)
+    kept, many = _sample_around(sdf, robot, [line] * 300, np.random.default_rng(0), cfg)
+    assert many == one and len(kept) > 0
+    _, all_tried = _sample_around(sdf, robot, [line] * 300, np.random.default_rng(0),
+                                  dataclasses.replace(cfg, dedupe=0.0))
+    assert all_tried == 300 * one
+    _, few = _sample_around(sdf, robot, [line] * 150, np.random.default_rng(0), cfg)
+    assert few == 150 * one  # at or below dedupe_paths: no dedupe

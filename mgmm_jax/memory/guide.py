@@ -97,6 +97,15 @@ class MapConfig:
         neighbors, max_edge, edge_step: the kNN edges (m) and their check spacing (m). At
             max_edge 4 m the check shares its compiled kernel with the roadmap's 2-4 m class.
         stand_in_step: m between the vertices of a stand-in (retrieved) path.
+        dedupe: m; sample around one path point per square of this side (the first
+            path's), not around every path's own points (0: every point): where paths
+            overlap, the same positions would be tried again and thinned away (`thin`).
+            Only for maps of more than `dedupe_paths` paths (16-point scenes: 480).
+            Generated scenes (seeds 5000-5013): storage-16 map 0.054 -> 0.028 s, wall
+            0.78 -> 0.70x DROMOS; curve-16 0.041 -> 0.025 s, 0.76 -> 0.69x; at 4 points
+            (60 paths) it saved 2 ms and its thinner map lost random-4-gen-5001 (a map
+            connected through a gap the car cannot drive, where the full one was cut and
+            filled), hence the threshold.
         fill: where the map around the retrieved paths does not connect a pair the tours
             need, this many uniform samples (`planning.roadmap.sample_states`, as DROMOS
             samples) join it before a stand-in path is used (0: never). The retrieved
@@ -121,6 +130,8 @@ class MapConfig:
     edge_step: float = 0.2
     stand_in_step: float = 1.0
     fill: int = 1000
+    dedupe: float = 1.0
+    dedupe_paths: int = 200
 
 
 @dataclasses.dataclass
@@ -301,10 +312,17 @@ def _sample_around(sdf: SdfGrid, robot: Robot, paths: list, rng: np.random.Gener
                    cfg: MapConfig):
     """(f64[N,2] kept positions, tried count): the map's samples around `paths`, all tries in
     one validity call."""
-    # Every `every`-th point of each path resampled every `spacing` m.
-    pts, hd = _resample_many(paths, cfg.spacing * cfg.every)
+    # Every `every`-th point of each path resampled every `spacing` m, one per square of
+    # that side (the paths of a scene's pairs share corridors: at 16 points, 480 paths).
+    step = cfg.spacing * cfg.every
+    pts, hd = _resample_many(paths, step)
     if len(pts) == 0:
         return np.zeros((0, 2)), 0
+    if cfg.dedupe > 0 and len(paths) > cfg.dedupe_paths:
+        key = np.floor(pts / cfg.dedupe).astype(np.int64)
+        _, first = np.unique(key[:, 0] * 1_000_003 + key[:, 1], return_index=True)
+        first = np.sort(first)
+        pts, hd = pts[first], hd[first]
     n, t = len(pts), cfg.tries
     r = cfg.radius * np.sqrt(rng.uniform(0.0, 1.0, (n, t)))
     a = rng.uniform(-np.pi, np.pi, (n, t))
