@@ -102,7 +102,12 @@ def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, 
     out = steer_iteration(sdf, robot, tree.states[parents], np.asarray(targets, np.float32), key,
                           np.uint32(index), steer_cfg, max_steps, goals, signs)
     states, controls, dts, steps, _, hits = out
-    states, controls, dts, steps, hits = jax.device_get((states, controls, dts, steps, hits))
+    return append_chains(tree, parents, *jax.device_get((states, controls, dts, steps, hits)))
+
+
+def append_chains(tree: MotionTree, parents, states, controls, dts, steps, hits):
+    """Append steered chains (host arrays, as `steer_batch` / `track_batch` return them) to
+    the tree with their path-cumulative goal masks: (ids i64[B,K], masks i64[B,K], steps)."""
     masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
     ids = tree.add_chains(parents, states, controls, dts, steps, masks)
     return ids, masks, steps

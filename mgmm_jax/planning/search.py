@@ -37,6 +37,7 @@ from mgmm_jax.planning.extend import (
     UNREACHABLE_CHECK_S,
     DeadlinePassed,
     SearchSetup,
+    append_chains,
     extend_tree,
 )
 from mgmm_jax.planning.lattice import Lattice, build_lattice
@@ -339,7 +340,6 @@ class _State:
     rescue_starts: list = dataclasses.field(default_factory=list)
     best_goals: int = 0  # the most goals any node has reached so far
     track_best: int = 0  # ... as the tour rollouts' trigger counts it (every robot)
-    track_calls: int = 0  # tour rollouts started
     track_it: int = 0  # the iteration of the last ones
     track_chunks: int = 0  # their kernel calls
     last_gain_it: int = 0  # the iteration that set best_goals (or ended a rescue)
@@ -532,7 +532,6 @@ def _track(s: _State, node: int = 0) -> int:
            else None)
     if got is None:
         return -1
-    s.track_calls += 1
     path, ends = got
     n_path = min(len(path), _TRACK_POINTS)
     pad = np.zeros((_TRACK_POINTS, 2), np.float32)
@@ -553,8 +552,7 @@ def _track(s: _State, node: int = 0) -> int:
                           cfg.track_steps, cfg.track_ahead)
         s.track_chunks += 1
         states, controls, dts, steps, hits, idx, gate, reached = jax.device_get(out)
-        masks = np.bitwise_or.accumulate(hits | tree.reached[parents][:, None], axis=1)
-        ids = tree.add_chains(parents, states, controls, dts, steps, masks)
+        ids, masks, steps = append_chains(tree, parents, states, controls, dts, steps, hits)
         s.extensions += b
         done = _update(s, ids, masks, steps)
         if done >= 0:
