@@ -51,9 +51,9 @@ from mgmm_jax.planning.roadmap import (
     RoadmapConfig,
     RoadmapGuide,
     connect_roadmap,
-    half_width,
     resample_legs,
     sample_states,
+    segments_clear,
 )
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
@@ -373,7 +373,7 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
         paths += got
         if got:
             tops[(i, j)] = got[0]
-    top = _clear_paths(sdf, robot, tops)
+    top = _clear_paths(sdf, robot, tops, cfg)
     check_deadline(deadline)
     kept, tried = _sample_around(sdf, robot, paths, rng, cfg)
     verts = _thin(kept, cfg.thin, cfg.max_vertices, rng)
@@ -443,28 +443,24 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
                      checked_edges=checked, order=order, filled=filled, top=top)
 
 
-def _clear_paths(sdf: SdfGrid, robot: Robot, paths: dict, step: float = 0.25) -> dict:
-    """The entries of `paths` (key -> f64[n,2] polyline) whose every point, resampled every
-    `step` m, clears a disc of the robot's half-width on the SDF grid (its certified
-    bound): one numpy pass over all of them."""
+def _clear_paths(sdf: SdfGrid, robot: Robot, paths: dict, cfg: MapConfig = MapConfig()) -> dict:
+    """The entries of `paths` (key -> f64[n,2] polyline) that pass the map's own edge check
+    (`planning.roadmap.segments_clear`) piece by piece: resampled every metre, each piece
+    checked every `edge_step` m or closer; all pieces of all paths in one call."""
     if not paths:
         return {}
     keys = list(paths)
-    pts, _, owner = _resample_many([paths[k] for k in keys], step, owners=True)
+    pts, _, owner = _resample_many([paths[k] for k in keys], 1.0, owners=True)
     ends = np.concatenate([np.asarray(paths[k], np.float64).reshape(-1, 2)[-1:] for k in keys])
-    pts = np.concatenate([pts, ends])  # each polyline's last point too
+    pts = np.concatenate([pts, ends])  # each polyline's last point closes it
     owner = np.concatenate([owner, np.arange(len(keys))])
-    values = np.asarray(sdf.values)
-    h, w = values.shape
-    g = (pts - np.asarray(sdf.origin, np.float64)) / float(sdf.cell)
-    gx, gy = np.clip(g[:, 0], 0.0, w - 1.001), np.clip(g[:, 1], 0.0, h - 1.001)
-    x0, y0 = np.floor(gx).astype(np.int64), np.floor(gy).astype(np.int64)
-    fx, fy = gx - x0, gy - y0
-    top = values[y0, x0] + fx * (values[y0, x0 + 1] - values[y0, x0])
-    bot = values[y0 + 1, x0] + fx * (values[y0 + 1, x0 + 1] - values[y0 + 1, x0])
-    ok = top + fy * (bot - top) - float(sdf.error) > half_width(robot)
+    order = np.argsort(owner, kind="stable")
+    pts, owner = pts[order], owner[order]
+    same = owner[1:] == owner[:-1]
+    n_points = int(np.ceil(cfg.max_edge / cfg.edge_step)) + 1  # the map's edge kernel
+    ok = segments_clear(sdf, robot, pts[:-1][same], pts[1:][same], n_points)
     bad = np.zeros(len(keys), bool)
-    np.logical_or.at(bad, owner, ~ok)
+    np.logical_or.at(bad, owner[:-1][same], ~ok)
     return {key: paths[key] for n, key in enumerate(keys) if not bad[n]}
 
 
@@ -493,27 +489,18 @@ class MemoryGuide(RoadmapGuide):
     def goal_distances(self) -> np.ndarray:
         return self.map.costs.copy()
 
-    def tour_path(self, order, spacing: float = 0.5, origin: int = -1,
-                  region: int | None = None):
-        """The tour's path for the search's rollouts: per leg the retrieved top-1 path where
-        it clears the SDF grid (`MotionMap.top`: driven by the robot in a past scene, so
-        smoother than the map's), else the map's path (`RoadmapGuide.tour_path`; always the
-        map's for a first leg from a region)."""
-        pts = np.concatenate([self.rm.xy[self.rm.start_vertex][None],
-                              self.rm.xy[self.rm.goal_vertex]])
-        legs, prev = [], origin + 1
-        for k, g in enumerate(order):
-            p = self.map.top.get((prev, g + 1)) if region is None or k else None
-            if p is None:
-                leg = self._leg(prev, g, region if k == 0 else None)
-                if leg is None:
-                    return None
-            else:
-                leg = np.concatenate([pts[prev][None], np.asarray(p, np.float64)[1:-1],
-                                      pts[g + 1][None]])
-            legs.append(leg)
-            prev = g + 1
-        return resample_legs(legs, spacing)
+    def _tour_leg(self, point: int, goal: int, vertex: int | None = None):
+        """A leg of the rollouts' tour path (`RoadmapGuide.tour_path`): the retrieved top-1
+        path where it clears the SDF grid (`MotionMap.top`: driven by the robot in a past
+        scene, so smoother than the map's), else the map's path (always the map's for a
+        first leg from a region `vertex`)."""
+        p = self.map.top.get((point, goal + 1)) if vertex is None else None
+        if p is None:
+            return super()._tour_leg(point, goal, vertex)
+        rm = self.rm
+        a = rm.xy[rm.start_vertex] if point == 0 else rm.xy[rm.goal_vertex[point - 1]]
+        return np.concatenate([a[None], np.asarray(p, np.float64)[1:-1],
+                               rm.xy[rm.goal_vertex[goal]][None]])
 
 
 def predict_and_map(scene: Scene, sdf: SdfGrid, robot: Robot, memory: Memory, k: int,

@@ -87,6 +87,20 @@ def _edge_clear(sdf: SdfGrid, a, b, radius, n_points: int):
     return jnp.all(sdf_lookup(sdf, pts) - sdf.error > radius, axis=1)
 
 
+def segments_clear(sdf: SdfGrid, robot: Robot, a, b, n_points: int) -> np.ndarray:
+    """bool[E]: segments a -> b (f[E,2]) whose `n_points` evenly spaced points all clear a
+    disc of the robot's half-width on the grid (the roadmap's edge check), in padded row
+    buckets so that the kernel's shapes stay few."""
+    if len(a) == 0:
+        return np.zeros(0, bool)
+    aa = pad_pow2(np.asarray(a), minimum=1024).astype(np.float32)
+    bb = pad_pow2(np.asarray(b), minimum=1024).astype(np.float32)
+    # Called with keywords and a Python float: one jit cache key (the warm-up calls it so).
+    res = map_rows(functools.partial(_edge_clear, sdf, radius=half_width(robot),
+                                     n_points=n_points), aa, bb)
+    return np.asarray(res[: len(a)], bool)
+
+
 def sample_states(scene: Scene, sdf: SdfGrid, robot: Robot, n: int, rng: np.random.Generator,
                   batch: int = 4096, headings: int = 1, deadline: float | None = None) -> np.ndarray:
     """n valid robot states (x, y, theta, 0, 0, trailers = theta): f64[n,dx].
@@ -186,11 +200,7 @@ def connect_roadmap(scene: Scene, sdf: SdfGrid, robot: Robot, verts: np.ndarray,
                 continue
             check_deadline(deadline)
             npts = int(np.ceil(min(hi, cfg.max_edge) / cfg.edge_step)) + 1
-            npts = min(npts, n_points)
-            aa = pad_pow2(a[sel], minimum=1024).astype(np.float32)
-            bb = pad_pow2(b[sel], minimum=1024).astype(np.float32)
-            res = map_rows(functools.partial(_edge_clear, sdf, radius=half_width(robot), n_points=npts), aa, bb)
-            ok[sel] = res[: len(sel)]
+            ok[sel] = segments_clear(sdf, robot, a[sel], b[sel], min(npts, n_points))
         pairs = pairs[ok]
         w = np.linalg.norm(xy[pairs[:, 0]] - xy[pairs[:, 1]], axis=1)
     else:
@@ -290,14 +300,14 @@ class RoadmapGuide:
         does not connect two consecutive points of the tour."""
         legs, prev = [], origin + 1
         for k, g in enumerate(order):
-            leg = self._leg(prev, g, region if k == 0 else None)
+            leg = self._tour_leg(prev, g, region if k == 0 else None)
             if leg is None:
                 return None
             legs.append(leg)
             prev = g + 1
         return resample_legs(legs, spacing)
 
-    def _leg(self, point: int, goal: int, vertex: int | None = None):
+    def _tour_leg(self, point: int, goal: int, vertex: int | None = None):
         """f64[n,2] the roadmap path from scene point `point` (0 = start, 1+g = goal g), or
         from `vertex` when given, to goal `goal`; None where they are not connected."""
         rm = self.rm
