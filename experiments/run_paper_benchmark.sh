@@ -22,12 +22,17 @@
 #
 # Runs one worker pinned per core (python -m mgmm_jax.bench, docs/performance.md), or Ray
 # workers with --executor ray. Options given here come after the defaults below and win
-# (e.g. --instances 100-109 for a short run). Interrupt it any time: running it again resumes
+# (e.g. --workers 1). Select instances with INSTANCES, not --instances: the generated
+# scenes of SCALE=seed are chosen by GEN_SEEDS. Interrupt it any time: running it again resumes
 # (done runs are skipped, crashed runs run again). The summary table is printed at the end;
 # `python -m mgmm_jax.bench --summary-only results/paper_benchmark.csv` prints it again.
 # Environment: PAPER_INSTANCES (default ../shared/data/paper-instances), OUT, SCALE,
 # PLANNERS (default "mgmm dromos sequential-rrt"), ROBOTS (default "car snake"),
-# SEEDS (default 0; e.g. "0-4"), TIME_LIMIT (default 10), MGMM_JAX_CACHE (compilation cache).
+# SEEDS (default 0; e.g. "0-4"), TIME_LIMIT (default 10), MGMM_JAX_CACHE (compilation cache),
+# INSTANCES (published indices, default 100-199; SCALE=seed 0-199),
+# FAMILIES (default "random curve maze storage"), GRIDS (default "2 3 4"), and for
+# SCALE=seed GEN_SEEDS (default 0-199: the generated scenes that make up 400 per cell) and
+# GEN (where they are written, default results/generated).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,11 +42,17 @@ SEEDS="${SEEDS:-0}"
 TIME_LIMIT="${TIME_LIMIT:-10}"
 PLANNERS="${PLANNERS:-mgmm dromos sequential-rrt}"
 ROBOTS="${ROBOTS:-car snake}"
+FAMILIES="${FAMILIES:-random curve maze storage}"
+GRIDS="${GRIDS:-2 3 4}"
+GEN_SEEDS="${GEN_SEEDS:-0-199}"
 case "$SCALE" in
-  published) OUT="${OUT:-results/paper_benchmark.csv}"; INSTANCES=100-199 ;;
-  seed) OUT="${OUT:-results/paper_benchmark_seed.csv}"; INSTANCES=0-199 ;;
+  published) OUT="${OUT:-results/paper_benchmark.csv}"; INSTANCES="${INSTANCES:-100-199}" ;;
+  seed) OUT="${OUT:-results/paper_benchmark_seed.csv}"; INSTANCES="${INSTANCES:-0-199}" ;;
   *) echo "error: SCALE must be published or seed, got '$SCALE'" >&2; exit 2 ;;
 esac
+if ! [[ "$GEN_SEEDS" =~ ^[0-9]+(-[0-9]+)?$ ]]; then
+  echo "error: GEN_SEEDS must be a seed or a range A-B, got '$GEN_SEEDS'" >&2; exit 2
+fi
 if [ ! -d "$ROOT/Instances" ]; then
   echo "error: no published instances at $ROOT (set PAPER_INSTANCES)" >&2; exit 2
 fi
@@ -54,24 +65,39 @@ for planners in "$(echo "$PLANNERS" | tr ' ' '\n' | grep -E '^(mgmm|dromos)$' | 
                 "$(echo "$PLANNERS" | tr ' ' '\n' | grep -vE '^(mgmm|dromos)$' | tr '\n' ' ')"; do
   [ -n "${planners// /}" ] || continue
   # shellcheck disable=SC2086
-  python -m mgmm_jax.bench --published "$ROOT" --families random curve maze storage \
-    --grids 2 3 4 --instances "$INSTANCES" --planners $planners "${RUN[@]}" "$@"
+  python -m mgmm_jax.bench --published "$ROOT" --families $FAMILIES \
+    --grids $GRIDS --instances "$INSTANCES" --planners $planners "${RUN[@]}" "$@"
 done
 
 if [ "$SCALE" = seed ]; then
-  GEN=results/generated
-  for family in random curve maze storage; do
-    for grid in 2 3 4; do
+  GEN="${GEN:-results/generated}"
+  first=${GEN_SEEDS%-*}; last=${GEN_SEEDS#*-}
+  want=$((last - first + 1))
+  cells=()
+  for family in $FAMILIES; do
+    for grid in $GRIDS; do
       cell="$family-$((grid * grid))"
-      n=$(find "$GEN/$cell" -name "$cell-gen-*.json" 2>/dev/null | wc -l)
-      if [ "$n" -lt 200 ]; then
-        python -m mgmm_jax.generate --family "$family" --grid "$grid" --seeds 0-199 \
+      cells+=("$GEN/$cell")
+      n=0
+      for ((s = first; s <= last; s++)); do
+        [ -f "$GEN/$cell/$(printf '%s-gen-%05d.json' "$cell" "$s")" ] && n=$((n + 1))
+      done
+      if [ "$n" -lt "$want" ]; then
+        python -m mgmm_jax.generate --family "$family" --grid "$grid" --seeds "$GEN_SEEDS" \
           --out "$GEN/$cell" --quiet
       fi
     done
   done
+  # Only the selected cells' folders and seeds (a folder may hold more from an earlier run).
+  scenes=()
+  for dir in "${cells[@]}"; do
+    cell=$(basename "$dir")
+    for ((s = first; s <= last; s++)); do
+      scenes+=("$dir/$(printf '%s-gen-%05d.json' "$cell" "$s")")
+    done
+  done
   # shellcheck disable=SC2086
-  python -m mgmm_jax.bench --scenes "$GEN" --published "$ROOT" --planners $PLANNERS \
+  python -m mgmm_jax.bench --scenes "${scenes[@]}" --published "$ROOT" --planners $PLANNERS \
     "${RUN[@]}" "$@"
 fi
 python -m mgmm_jax.bench --summary-only "$OUT"
