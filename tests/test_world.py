@@ -259,3 +259,54 @@ def test_fast_check_is_conservative_on_generated_families(family):
         exact = mg.is_valid_exact(scene, robot, s)
         assert not np.any(fast & ~exact)
         assert np.sum(~fast & exact) <= 0.05 * exact.sum()
+
+
+def _segments_meet(p, p2, q, q2) -> bool:
+    """Exact (integer) test whether closed segments p-p2 and q-q2 share a point."""
+    def orient(a, b, c):
+        return int(np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])))
+
+    def on(a, b, c):  # c on segment a-b, given collinear
+        return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(a[1], b[1])
+
+    o1, o2, o3, o4 = orient(p, p2, q), orient(p, p2, q2), orient(q, q2, p), orient(q, q2, p2)
+    if o1 != o2 and o3 != o4 and 0 not in (o1, o2, o3, o4):
+        return True
+    return ((o1 == 0 and on(p, p2, q)) or (o2 == 0 and on(p, p2, q2))
+            or (o3 == 0 and on(q, q2, p)) or (o4 == 0 and on(q, q2, p2)))
+
+
+def test_polygons_self_intersect_against_brute_force():
+    """The sweep over all polygons at once agrees with every pair of non-adjacent edges
+    tested one by one, on integer polygons full of touching and collinear edges."""
+    from mgmm_jax.world.scene import dedupe_vertices, polygon_self_intersects, polygons_self_intersect
+
+    rng = np.random.default_rng(3)
+    polys = [p for p in (dedupe_vertices(rng.integers(0, 5, (n, 2)).astype(float))
+                         for n in (4, 5, 6, 7, 9) for _ in range(120)) if len(p) >= 3]
+    want = []
+    for p in polys:
+        n = len(p)
+        want.append(any(_segments_meet(p[i], p[(i + 1) % n], p[j], p[(j + 1) % n])
+                        for i in range(n) for j in range(i + 2, n) if not (i == 0 and j == n - 1)))
+    got = polygons_self_intersect(polys)
+    assert 0.2 < np.mean(want) < 0.9  # both kinds are well represented
+    assert got.tolist() == want
+    assert [polygon_self_intersects(p) for p in polys[:50]] == want[:50]
+
+
+def test_points_in_obstacles_few_points_path_matches_per_polygon_path():
+    """<= 64 points go through one pass over every edge; more through the per-polygon loop:
+    the same answers, including points on vertices and edges."""
+    from mgmm_jax.world.scene import points_in_obstacles
+
+    rng = np.random.default_rng(4)
+    for scene in (mg.make_family(f).sample(3, 11) for f in ("random", "curve", "maze", "storage")):
+        verts = np.concatenate(scene.polygons)
+        pts = np.concatenate([rng.uniform(0, 50, (150, 2)), verts[rng.integers(0, len(verts), 40)],
+                              (verts[:10] + verts[1:11]) / 2])
+        many = points_in_obstacles(pts, scene)  # the loop
+        few = np.concatenate([points_in_obstacles(pts[k:k + 50], scene)
+                              for k in range(0, len(pts), 50)])
+        assert many.any() and not many.all()
+        assert few.tolist() == many.tolist()

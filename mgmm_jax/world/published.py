@@ -22,7 +22,7 @@ from mgmm_jax.world.scene import (
     Polygon,
     Scene,
     dedupe_vertices,
-    polygon_self_intersects,
+    polygons_self_intersect,
     save_scene,
     validate_placement,
 )
@@ -33,9 +33,9 @@ PUBLISHED_NAMES = {"random": "Random", "curve": "Curves", "maze": "Maze", "stora
 GRIDS = (2, 3, 4)
 
 
-def _numbers(path: Path, text: str) -> list[float]:
+def _numbers(path: Path, text: str) -> np.ndarray:
     try:
-        return [float(t) for t in text.split()]
+        return np.array(text.split(), dtype=np.float64)
     except ValueError as exc:
         raise SceneError(f"{path}: not a list of numbers: {exc}") from None
 
@@ -47,7 +47,7 @@ def read_published_obstacles(path) -> list[np.ndarray]:
         vals = _numbers(path, path.read_text())
     except OSError as exc:
         raise SceneError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    if not vals:
+    if not len(vals):
         raise SceneError(f"{path}: empty obstacle file")
     count, pos, polys = int(vals[0]), 1, []
     for k in range(count):
@@ -57,13 +57,17 @@ def read_published_obstacles(path) -> list[np.ndarray]:
         coords = vals[pos + 1 : pos + 1 + 2 * n]
         if n < 3 or len(coords) != 2 * n:
             raise SceneError(f"{path}: polygon {k}: bad vertex count {n}")
-        poly = dedupe_vertices(np.asarray(coords, dtype=np.float64).reshape(n, 2))
-        if len(poly) < 3 or polygon_self_intersects(poly):
+        poly = dedupe_vertices(coords.reshape(n, 2))
+        if len(poly) < 3:
             raise SceneError(f"{path}: polygon {k}: degenerate or self-intersecting")
         polys.append(poly)
         pos += 1 + 2 * n
     if pos != len(vals):
         raise SceneError(f"{path}: {len(vals) - pos} numbers after the last polygon")
+    crossed = polygons_self_intersect(polys)
+    if crossed.any():
+        raise SceneError(f"{path}: polygon {int(np.argmax(crossed))}: degenerate or "
+                         "self-intersecting")
     return polys
 
 

@@ -7,6 +7,7 @@ lists and raises `SceneError` naming the file, the field and the bad value.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -98,10 +99,31 @@ class Scene:
     def n_goals(self) -> int:
         return int(self.goals.shape[0])
 
-    @property
-    def polygons(self) -> list[np.ndarray]:
-        """Every polygon and box as a vertex array f64[n,2] (circles excluded)."""
-        return [o.to_polygon() for o in self.obstacles if not isinstance(o, Circle)]
+    @functools.cached_property
+    def polygons(self) -> tuple[np.ndarray, ...]:
+        """Every polygon and box as a vertex array f64[n,2] (circles excluded), made once per
+        scene and read-only."""
+        out = []
+        for o in self.obstacles:
+            if not isinstance(o, Circle):
+                poly = np.array(o.to_polygon(), dtype=np.float64)
+                poly.flags.writeable = False
+                out.append(poly)
+        return tuple(out)
+
+    @functools.cached_property
+    def polygon_edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every edge of `polygons`, polygon after polygon: start points f64[E,2], end points
+        f64[E,2], and the index of each polygon's first edge int[P] (read-only)."""
+        polys = self.polygons
+        if not polys:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
+        a = np.concatenate(polys)
+        starts = np.cumsum([0] + [len(p) for p in polys[:-1]])
+        b = a[_next_vertex(np.array([len(p) for p in polys]))]
+        for arr in (a, b, starts):
+            arr.flags.writeable = False
+        return a, b, starts
 
     @property
     def circles(self) -> np.ndarray:
@@ -139,15 +161,31 @@ def points_in_polygon(points: np.ndarray, poly: np.ndarray) -> np.ndarray:
     return np.sum(crosses & (x < xi), axis=1) % 2 == 1
 
 
+_FEW_POINTS = 64  # up to this many points: one pass over every edge of the scene
+
+
 def points_in_obstacles(points: np.ndarray, scene: Scene) -> np.ndarray:
-    """bool[M]: inside (or on) any obstacle of the scene."""
+    """bool[M]: inside (or on) any obstacle of the scene (the even-odd test of
+    `points_in_polygon`, per polygon)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     inside = np.zeros(len(points), dtype=bool)
-    for poly in scene.polygons:
-        lo, hi = poly.min(axis=0), poly.max(axis=0)
-        near = np.all((points >= lo) & (points <= hi), axis=1)
-        if near.any():
-            inside[near] |= points_in_polygon(points[near], poly)
+    if len(points) <= _FEW_POINTS:
+        # A few points (a start, the goal centres): every edge at once, the crossings summed
+        # per polygon; the same arithmetic as points_in_polygon.
+        a, b, starts = scene.polygon_edges
+        if len(a):
+            x, y = points[:, 0:1], points[:, 1:2]
+            crosses = (a[:, 1] > y) != (b[:, 1] > y)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                xi = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+            counts = np.add.reduceat((crosses & (x < xi)).astype(np.int32), starts, axis=1)
+            inside = np.any(counts % 2 == 1, axis=1)
+    else:
+        for poly in scene.polygons:
+            lo, hi = poly.min(axis=0), poly.max(axis=0)
+            near = np.all((points >= lo) & (points <= hi), axis=1)
+            if near.any():
+                inside[near] |= points_in_polygon(points[near], poly)
     for cx, cy, r in scene.circles:
         inside |= np.hypot(points[:, 0] - cx, points[:, 1] - cy) <= r
     return inside
@@ -155,7 +193,7 @@ def points_in_obstacles(points: np.ndarray, scene: Scene) -> np.ndarray:
 
 def dedupe_vertices(poly: np.ndarray) -> np.ndarray:
     """Drop vertices equal to their predecessor (cyclically); published files repeat some."""
-    keep = np.any(poly != np.roll(poly, 1, axis=0), axis=1)
+    keep = np.any(poly != np.concatenate([poly[-1:], poly[:-1]]), axis=1)
     if not keep.any():
         return poly[:1]
     return poly[keep]
@@ -163,17 +201,51 @@ def dedupe_vertices(poly: np.ndarray) -> np.ndarray:
 
 def polygon_self_intersects(poly: np.ndarray) -> bool:
     """True if two non-adjacent edges of the closed polygon touch or cross."""
-    n = len(poly)
-    a, b = poly, np.roll(poly, -1, axis=0)
-    # Only edge pairs whose bounding boxes touch can meet: one O(n^2) boolean test, then the
-    # exact test on those few pairs (published polygons have up to ~200 vertices).
-    (x0, y0), (x1, y1) = np.minimum(a, b).T, np.maximum(a, b).T
-    i, j = np.nonzero((x0[:, None] <= x1) & (x0 <= x1[:, None]) & (y0[:, None] <= y1) & (y0 <= y1[:, None]))
-    # Adjacent edges (j == i + 1, and the first with the last) share a vertex: not a crossing.
-    keep = (j >= i + 2) & ~((i == 0) & (j == n - 1))
+    return bool(polygons_self_intersect([poly])[0])
+
+
+def _next_vertex(sizes: np.ndarray) -> np.ndarray:
+    """For polygons of `sizes` vertices stored one after another: the index of each
+    vertex's successor (the last vertex of a polygon wraps to its first)."""
+    nxt = np.arange(1, int(np.sum(sizes)) + 1)
+    ends = np.cumsum(sizes)
+    nxt[ends - 1] = ends - sizes
+    return nxt
+
+
+def polygons_self_intersect(polys) -> np.ndarray:
+    """bool[len(polys)]: `polygon_self_intersects` of each polygon, all edges at once.
+
+    Only edge pairs whose bounding boxes touch can meet, so a sweep over the edges sorted by
+    their left end finds those pairs (a few per edge: published polygons have up to ~200
+    short edges), and the exact test runs on them alone.
+    """
+    polys = [np.asarray(p, dtype=np.float64) for p in polys]
+    hit = np.zeros(len(polys), dtype=bool)
+    if not polys:
+        return hit
+    sizes = np.array([len(p) for p in polys])
+    a = np.concatenate(polys)
+    b = a[_next_vertex(sizes)]
+    owner = np.repeat(np.arange(len(polys)), sizes)
+    local = np.arange(len(a)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    order = np.argsort(lo[:, 0], kind="stable")
+    # Sorted position s pairs with every later position whose left end is <= s's right end.
+    last = np.searchsorted(lo[order, 0], hi[order, 0], side="right")
+    count = np.maximum(last - np.arange(len(a)) - 1, 0)
+    s = np.repeat(np.arange(len(a)), count)
+    t = s + 1 + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    i, j = np.minimum(order[s], order[t]), np.maximum(order[s], order[t])
+    n = sizes[owner[i]]
+    li, lj = local[i], local[j]
+    # Same polygon, y ranges touching too, and not adjacent (j == i + 1, and the first edge
+    # with the last, share a vertex: not a crossing).
+    keep = ((owner[i] == owner[j]) & (lo[i, 1] <= hi[j, 1]) & (lo[j, 1] <= hi[i, 1])
+            & (lj >= li + 2) & ~((li == 0) & (lj == n - 1)))
     i, j = i[keep], j[keep]
     if len(i) == 0:
-        return False
+        return hit
     p, r = a[i], b[i] - a[i]
     q, s = a[j], b[j] - a[j]
 
@@ -192,9 +264,10 @@ def polygon_self_intersects(poly: np.ndarray) -> bool:
         rr = np.einsum("ij,ij->i", r, r)
         t0 = np.einsum("ij,ij->i", qp, r) / np.where(rr > 0, rr, 1)
         t1 = t0 + np.einsum("ij,ij->i", s, r) / np.where(rr > 0, rr, 1)
-        lo, hi = np.minimum(t0, t1), np.maximum(t0, t1)
-        proper |= collinear & (hi >= 0) & (lo <= 1)
-    return bool(proper.any())
+        lo_t, hi_t = np.minimum(t0, t1), np.maximum(t0, t1)
+        proper |= collinear & (hi_t >= 0) & (lo_t <= 1)
+    hit[owner[i[proper]]] = True
+    return hit
 
 
 # --------------------------------------------------------------------------- parsing
@@ -249,9 +322,7 @@ def _parse_obstacle(ctx: _Ctx, obj, field: str) -> Obstacle:
         verts = dedupe_vertices(verts)
         if len(verts) < 3:
             raise ctx.fail(f"{field}.polygon", f"has {len(verts)} distinct points; needs at least 3")
-        if polygon_self_intersects(verts):
-            raise ctx.fail(f"{field}.polygon", "intersects itself")
-        return Polygon(verts)
+        return Polygon(verts)  # self-intersection: all polygons at once, in scene_from_json
     if kind == "box":
         c = ctx.numbers(ctx.get(body, "center", f"{field}.box"), f"{field}.box.center", (2,))
         h = ctx.numbers(
@@ -295,6 +366,11 @@ def scene_from_json(data, source: str = "<scene>") -> Scene:
     if not isinstance(raw_obs, list):
         raise ctx.fail("obstacles", f"expected a list, got {_short(raw_obs)}")
     obstacles = tuple(_parse_obstacle(ctx, o, f"obstacles[{k}]") for k, o in enumerate(raw_obs))
+    poly_at = [k for k, o in enumerate(obstacles) if isinstance(o, Polygon)]
+    crossed = polygons_self_intersect([obstacles[k].vertices for k in poly_at])
+    if crossed.any():
+        raise ctx.fail(f"obstacles[{poly_at[int(np.argmax(crossed))]}].polygon",
+                       "intersects itself")
     raw_goals = ctx.get(data, "goals", "")
     if not isinstance(raw_goals, list) or not raw_goals:
         raise ctx.fail("goals", f"expected a non-empty list, got {_short(raw_goals)}")
