@@ -101,3 +101,38 @@ def test_variants_keep_paths_clear_and_are_deterministic(focus):
             assert np.all(after[before >= 0.8] >= 0.25)
             checked += 1
     assert checked > 5
+
+
+def _reference_samples(poly, h):
+    """One polygon's sample points the slow way: `families.raster_window` on the polygon
+    shifted next to the origin, then its boundary every <= h/2 metres."""
+    from mgmm_jax.world.families import raster_window
+
+    base = np.floor(poly.min(axis=0) / h) * h - h
+    q = poly - base
+    i0, j0, m = raster_window(q, h, int(np.ceil(q.max() / h)) + 2)
+    ii, jj = np.nonzero(m)
+    inner = np.stack([(jj + j0 + 0.5) * h, (ii + i0 + 0.5) * h], axis=1) + base
+    a, b = poly, np.roll(poly, -1, axis=0)
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / (0.5 * h)).astype(int), 1)
+    i = np.repeat(np.arange(len(a)), n)
+    t = np.arange(len(i)) - np.repeat(np.cumsum(n) - n, n)
+    return np.concatenate([inner, a[i] + (t / n[i])[:, None] * (b[i] - a[i])])
+
+
+@pytest.mark.parametrize("family", ["random", "curve", "maze", "storage"])
+def test_sample_polygons_matches_per_polygon_reference(family):
+    """All polygons in one pass give the same points, in the same order, as polygon by
+    polygon (the encoder's input must not change with the implementation)."""
+    from mgmm_jax.memory.raster import sample_polygons
+
+    from mgmm_jax.world.families import make_family
+
+    polys = obstacle_polygons(make_family(family).sample(3, 21))
+    rng = np.random.default_rng(5)
+    polys += [rng.uniform(0, 3, (n, 2)) for n in (3, 4, 7) for _ in range(5)]  # self-crossing
+    for h in (0.3, 0.17):
+        pts, owner = sample_polygons(polys, h)
+        want = [_reference_samples(p, h) for p in polys]
+        assert np.array_equal(pts, np.concatenate(want))
+        assert np.array_equal(owner, np.repeat(np.arange(len(polys)), [len(w) for w in want]))

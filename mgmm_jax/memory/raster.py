@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mgmm_jax.world.families import raster_window
 from mgmm_jax.world.scene import Circle, Scene
 
 CIRCLE_SIDES = 32
@@ -107,34 +106,104 @@ def obstacle_polygons(scene: Scene) -> list[np.ndarray]:
     return out
 
 
-def _sample_polygon(poly: np.ndarray, h: float) -> np.ndarray:
-    """f64[M,2]: the centres of an h-metre grid that lie inside poly (a scanline even-odd
-    test, `families.raster_window`) plus its boundary every <= h/2 metres."""
-    key = (poly.tobytes(), float(h))
-    hit = _SAMPLES.get(key)
-    if hit is not None:
-        return hit
-    lo = poly.min(axis=0)
-    # The window test works on a grid anchored at 0: shift the polygon next to the origin.
+def sample_polygons(polys, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every polygon's sample points, all polygons in one numpy pass.
+
+    Per polygon: the centres of an h-metre grid that lie inside it (even-odd along each
+    grid row, the arithmetic of `families.raster_window` on the polygon shifted next to the
+    origin), row by row, then its boundary every <= h/2 metres, edge by edge; polygons in
+    order.
+
+    Returns:
+        (points f64[N,2], owner int[N]) with owner the polygon index of each point.
+    """
+    polys = [np.asarray(p, dtype=np.float64) for p in polys]
+    if not polys:
+        return np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
+    sizes = np.array([len(p) for p in polys])
+    first = np.cumsum(sizes) - sizes
+    poly_of = np.repeat(np.arange(len(polys)), sizes)
+    nxt = np.arange(1, len(poly_of) + 1)
+    nxt[first + sizes - 1] = first
+    a = np.concatenate(polys)
+    b = a[nxt]
+    lo = np.stack([p.min(axis=0) for p in polys])
+    # The grid is anchored at 0 after shifting each polygon next to the origin.
     base = np.floor(lo / h) * h - h
-    q = poly - base
-    npix = int(np.ceil((q.max(axis=0).max()) / h)) + 2
-    i0, j0, m = raster_window(q, h, npix)
-    ii, jj = np.nonzero(m)
-    inner = np.stack([(jj + j0 + 0.5) * h, (ii + i0 + 0.5) * h], axis=1) + base
-    a, b = poly, np.roll(poly, -1, axis=0)
+    q = a - base[poly_of]
+    qb = q[nxt]
+    qlo = np.minimum.reduceat(q, first, axis=0)
+    qhi = np.maximum.reduceat(q, first, axis=0)
+    npix = np.ceil(qhi.max(axis=1) / h).astype(np.int64) + 2
+    i0 = np.maximum(np.ceil(qlo[:, 1] / h - 0.5), 0).astype(np.int64)
+    i1 = np.minimum(np.floor(qhi[:, 1] / h - 0.5).astype(np.int64), npix - 1)
+    j0 = np.maximum(np.ceil(qlo[:, 0] / h - 0.5), 0).astype(np.int64)
+    j1 = np.minimum(np.floor(qhi[:, 0] / h - 0.5).astype(np.int64), npix - 1)
+    rows = np.where(j1 >= j0, np.maximum(i1 - i0 + 1, 0), 0)
+
+    # Every (grid row, edge) of each polygon: where the edge crosses the row.
+    pairs = rows * sizes
+    k = np.repeat(np.arange(len(polys)), pairs)
+    l = np.arange(pairs.sum()) - np.repeat(np.cumsum(pairs) - pairs, pairs)
+    row = i0[k] + l // sizes[k]
+    e = first[k] + l % sizes[k]
+    yc = (row + 0.5) * h
+    ay, by = q[e, 1], qb[e, 1]
+    cross = (ay > yc) != (by > yc)
+    k, row, e, yc = k[cross], row[cross], e[cross], yc[cross]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = q[e, 0] + (yc - q[e, 1]) * (qb[e, 0] - q[e, 0]) / (qb[e, 1] - q[e, 1])
+    # Sorted along each (polygon, row), consecutive crossings bound the inside spans (a
+    # closed polygon crosses a row an even number of times).
+    order = np.lexsort((x, row, k))
+    k, row, x = k[order], row[order], x[order]
+    k, row, xs, xe = k[0::2], row[0::2], x[0::2], x[1::2]
+    # Candidate columns with a margin of one, then the exact test xs <= centre < xe.
+    c0 = np.maximum(np.ceil(xs / h - 0.5).astype(np.int64) - 1, j0[k])
+    c1 = np.minimum(np.floor(xe / h - 0.5).astype(np.int64) + 1, j1[k])
+    width = np.maximum(c1 - c0 + 1, 0)
+    span = np.repeat(np.arange(len(k)), width)
+    col = c0[span] + np.arange(width.sum()) - np.repeat(np.cumsum(width) - width, width)
+    xc = (col + 0.5) * h
+    inside = (xc >= xs[span]) & (xc < xe[span])
+    span, col = span[inside], col[inside]
+    ki = k[span]
+    inner = np.stack([(col + 0.5) * h, (row[span] + 0.5) * h], axis=1) + base[ki]
+
+    # The boundary, every <= h/2 metres, in world coordinates.
     n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / (0.5 * h)).astype(int), 1)
     i = np.repeat(np.arange(len(a)), n)
     t = np.arange(len(i)) - np.repeat(np.cumsum(n) - n, n)
     edge = a[i] + (t / n[i])[:, None] * (b[i] - a[i])
-    out = np.concatenate([inner, edge])
-    if len(_SAMPLES) > 4096:  # walls repeat across a cell's scenes; clutter rarely does
-        _SAMPLES.clear()
-    _SAMPLES[key] = out
-    return out
+
+    # Polygon by polygon: its inner points, then its boundary points.
+    owner = np.concatenate([ki, poly_of[i]])
+    part = np.concatenate([np.zeros(len(ki), np.intp), np.ones(len(i), np.intp)])
+    order = np.lexsort((part, owner))  # stable: rows and edges keep their order
+    return np.concatenate([inner, edge])[order], owner[order]
 
 
-_SAMPLES: dict = {}
+_WALL_SAMPLES: dict = {}  # (vertex bytes, h) -> sample points of a family's fixed wall
+
+
+def _samples(polys, fixed, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """`sample_polygons` of polys, the family's fixed walls (`fixed[i]`) read from a cache:
+    they are the same in every scene of a cell, and big."""
+    keys = [(p.tobytes(), float(h)) if f else None for p, f in zip(polys, fixed)]
+    todo = [i for i, key in enumerate(keys) if key is None or key not in _WALL_SAMPLES]
+    pts, own = sample_polygons([polys[i] for i in todo], h)
+    fresh = np.split(pts, np.cumsum(np.bincount(own, minlength=len(todo)))[:-1])
+    parts = dict(zip(todo, fresh))
+    for i in todo:
+        if keys[i] is not None:
+            if len(_WALL_SAMPLES) > 1024:
+                _WALL_SAMPLES.clear()
+            _WALL_SAMPLES[keys[i]] = parts[i]
+    out = [parts[i] if i in parts else _WALL_SAMPLES[keys[i]] for i in range(len(polys))]
+    if not out:
+        return np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
+    return (np.concatenate(out),
+            np.repeat(np.arange(len(polys)), [len(x) for x in out]))
 
 
 def _wall_keys(scene: Scene) -> set:
@@ -165,18 +234,16 @@ def scene_geometry(scene: Scene, cfg: RasterConfig = RasterConfig(),
     """
     polys = obstacle_polygons(scene)
     walls = _wall_keys(scene)
-    pts, owner, center, radius, movable, big = [], [], [], [], [], []
-    for i, p in enumerate(polys):
+    center, radius, movable, big = [], [], [], []
+    for p in polys:
         c = 0.5 * (p.min(axis=0) + p.max(axis=0))
-        s = _sample_polygon(p, cfg.spacing) - c
-        pts.append(s)
-        owner.append(np.full(len(s), i))
         center.append(c)
         r = float(np.linalg.norm(p - c, axis=1).max())
         radius.append(r)
         movable.append(0.0 if _box_key(p) in walls else 1.0)
         big.append(1.0 if r > BIG_RADIUS else 0.0)
-    n = sum(len(s) for s in pts)
+    samples, sample_owner = _samples(polys, [m == 0.0 for m in movable], cfg.spacing)
+    n = len(samples)
     o = len(polys)
     no = n_obstacles or _pow2(o, 64)
     # One bucket holds every published scene (5.6k-12.5k points): a warm process never
@@ -189,8 +256,8 @@ def scene_geometry(scene: Scene, cfg: RasterConfig = RasterConfig(),
     own = np.full(npt, no - 1, np.int32)
     w = np.zeros(npt, np.float32)
     if n:
-        local[:n] = np.concatenate(pts)
-        own[:n] = np.concatenate(owner)
+        local[:n] = samples - np.asarray(center)[sample_owner]
+        own[:n] = sample_owner
         w[:n] = 1.0
 
     def padded(v, fill=0.0, shape=()):
