@@ -88,8 +88,8 @@ _TILE = 8  # nodes per tile side; grid sides are multiples of it
 
 def _segments(scene: Scene) -> np.ndarray:
     """All polygon boundary segments: f64[E, 2, 2]."""
-    segs = [np.stack([p, np.roll(p, -1, axis=0)], axis=1) for p in scene.polygons]
-    return np.concatenate(segs) if segs else np.zeros((0, 2, 2))
+    a, b, _ = scene.polygon_edges
+    return np.stack([a, b], axis=1)
 
 
 def _tile_pairs(segs: np.ndarray, origin, cell: float, n_tiles_xy):
@@ -106,16 +106,18 @@ def _tile_pairs(segs: np.ndarray, origin, cell: float, n_tiles_xy):
     k = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
     gx = i0[seg, 0] + k % nx[seg]
     gy = i0[seg, 1] + k // nx[seg]
-    # Keep tiles whose centre is within BAND + half-diagonal of the segment.
-    centre = origin + span * (np.stack([gx, gy], axis=1) + 0.5) - cell / 2
-    a, b = segs[seg, 0], segs[seg, 1]
-    d = b - a
-    t = np.clip(
-        np.einsum("ij,ij->i", centre - a, d) / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300),
-        0.0,
-        1.0,
-    )
-    near = np.linalg.norm(centre - a - t[:, None] * d, axis=1) <= BAND + span / math.sqrt(2)
+    # Keep tiles whose centre is within BAND + half-diagonal of the segment (a pair beyond
+    # that only holds distances >= BAND, the grid's clamp: dropping it changes nothing).
+    a = segs[:, 0]
+    d = segs[:, 1] - a
+    inv = 1.0 / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
+    px = origin[0] + span * (gx + 0.5) - cell / 2 - a[seg, 0]
+    py = origin[1] + span * (gy + 0.5) - cell / 2 - a[seg, 1]
+    dx, dy = d[seg, 0], d[seg, 1]
+    t = np.clip((px * dx + py * dy) * inv[seg], 0.0, 1.0)
+    px -= t * dx
+    py -= t * dy
+    near = px * px + py * py <= (BAND + span / math.sqrt(2)) ** 2
     return gy[near] * tx + gx[near], seg[near]
 
 
@@ -159,28 +161,27 @@ def _crossings(scene: Scene, origin, cell: float, shape):
     overlapping polygons are handled and a single cumulative sum serves them all.
     """
     h, w = shape
-    rows, cols, signs = [], [], []
-    for poly in scene.polygons:
-        x, y = poly[:, 0], poly[:, 1]
-        if np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y) < 0:  # clockwise: flip
-            poly = poly[::-1]
-        a, b = poly, np.roll(poly, -1, axis=0)
-        r0 = np.ceil((np.minimum(a[:, 1], b[:, 1]) - origin[1]) / cell).astype(np.int64)
-        r1 = np.ceil((np.maximum(a[:, 1], b[:, 1]) - origin[1]) / cell).astype(np.int64)
-        r0, r1 = np.clip(r0, 0, h), np.clip(r1, 0, h)
-        n = r1 - r0  # rows y_r with min <= y_r < max cross this edge (half-open: no double count)
-        edge = np.repeat(np.arange(len(a)), n)
-        row = r0[edge] + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-        yr = origin[1] + cell * row
-        ya, yb = a[edge, 1], b[edge, 1]
-        xc = a[edge, 0] + (yr - ya) * (b[edge, 0] - a[edge, 0]) / (yb - ya)
-        rows.append(row)
-        cols.append(np.clip(np.ceil((xc - origin[0]) / cell).astype(np.int64), 0, w))
-        signs.append(np.where(yb < ya, 1.0, -1.0))
-    if not rows:
+    a, b, starts = scene.polygon_edges
+    if not len(a):
         return np.zeros(0, np.int64), np.zeros(0, np.float32)
-    row, col = np.concatenate(rows), np.concatenate(cols)
-    return row * (w + 1) + col, np.concatenate(signs).astype(np.float32)
+    sizes = np.diff(np.append(starts, len(a)))
+    clockwise = np.array([np.dot(p[:, 0], np.roll(p[:, 1], -1)) - np.dot(np.roll(p[:, 0], -1),
+                                                                         p[:, 1]) < 0
+                          for p in scene.polygons])
+    # A clockwise polygon is walked backwards: each of its edges from its end to its start.
+    flip = np.repeat(clockwise, sizes)[:, None]
+    a, b = np.where(flip, b, a), np.where(flip, a, b)
+    r0 = np.ceil((np.minimum(a[:, 1], b[:, 1]) - origin[1]) / cell).astype(np.int64)
+    r1 = np.ceil((np.maximum(a[:, 1], b[:, 1]) - origin[1]) / cell).astype(np.int64)
+    r0, r1 = np.clip(r0, 0, h), np.clip(r1, 0, h)
+    n = r1 - r0  # rows y_r with min <= y_r < max cross this edge (half-open: no double count)
+    edge = np.repeat(np.arange(len(a)), n)
+    row = r0[edge] + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    yr = origin[1] + cell * row
+    ya, yb = a[edge, 1], b[edge, 1]
+    xc = a[edge, 0] + (yr - ya) * (b[edge, 0] - a[edge, 0]) / (yb - ya)
+    col = np.clip(np.ceil((xc - origin[0]) / cell).astype(np.int64), 0, w)
+    return row * (w + 1) + col, np.where(yb < ya, 1.0, -1.0).astype(np.float32)
 
 
 def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
