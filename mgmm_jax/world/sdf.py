@@ -208,9 +208,16 @@ def _finish(acc, toggles, shape):
     tx, ty = w // _TILE, h // _TILE
     dist = jnp.sqrt(acc[: tx * ty]).reshape(ty, tx, _TILE, _TILE).transpose(0, 2, 1, 3)
     dist = dist.reshape(h, w)
-    # associative_scan, not cumsum: 3.3 ms against 8.4 ms for 1088 x 1089 on this CPU
-    depth = jax.lax.associative_scan(jnp.add, toggles[: h * (w + 1)].reshape(h, w + 1)[:, :w],
-                                     axis=1)
+    # The depth (polygons containing a node) is the prefix sum of the crossings along each
+    # row, taken as two matrix products: within each 8-node piece of a row, then over the
+    # pieces (1.8 ms for 1088 x 1088 on this CPU; associative_scan 4.4, cumsum 12). Small
+    # integers: exact in float32.
+    pieces = toggles[: h * (w + 1)].reshape(h, w + 1)[:, :w].reshape(h, tx, _TILE)
+    hi = jax.lax.Precision.HIGHEST
+    inner = jnp.matmul(pieces, jnp.triu(jnp.ones((_TILE, _TILE), jnp.float32)), precision=hi)
+    before = jnp.matmul(inner[:, :, -1], jnp.triu(jnp.ones((tx, tx), jnp.float32), 1),
+                        precision=hi)
+    depth = (inner + before[:, :, None]).reshape(h, w)
     return jnp.where(depth > 0.5, -dist, dist)
 
 
