@@ -80,7 +80,7 @@ if [ "$SCALE" = seed ]; then
       cells+=("$GEN/$cell")
       n=0
       for ((s = first; s <= last; s++)); do
-        [ -f "$GEN/$cell/$(printf '%s-gen-%05d.json' "$cell" "$s")" ] && n=$((n + 1))
+        if [ -f "$GEN/$cell/$(printf '%s-gen-%05d.json' "$cell" "$s")" ]; then n=$((n + 1)); fi
       done
       if [ "$n" -lt "$want" ]; then
         python -m mgmm_jax.generate --family "$family" --grid "$grid" --seeds "$GEN_SEEDS" \
