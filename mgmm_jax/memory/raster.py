@@ -26,8 +26,8 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mgmm_jax import pytree
 from mgmm_jax.world.scene import Circle, Scene
 
 CIRCLE_SIDES = 32
@@ -59,7 +59,7 @@ class RasterConfig:
                              f"{self.image}")
 
 
-@struct.dataclass
+@pytree.dataclass
 class SceneGeom:
     """A scene's obstacles as padded point clouds (one environment; stack for many).
 

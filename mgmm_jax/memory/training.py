@@ -24,10 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from mgmm_jax import pytree
 from mgmm_jax.memory.augment import AugmentConfig, batch_variants, env_variants
 from mgmm_jax.memory.encoder import EncoderConfig, encode, init_params
 from mgmm_jax.memory.raster import RasterConfig, SceneGeom, stack_geometries
@@ -61,7 +61,7 @@ class TrainConfig:
     focus: bool = False
 
 
-@struct.dataclass
+@pytree.dataclass
 class TrainData:
     """A cell's training environments on the device.
 

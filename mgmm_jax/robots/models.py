@@ -15,15 +15,15 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mgmm_jax import pytree
 from mgmm_jax.errors import RobotError
 
 BODY_LENGTH_SNAKE = 0.66  # l in the trailer equation
 HITCH_GAP_SNAKE = 0.01  # d
 
 
-@struct.dataclass
+@pytree.dataclass
 class Robot:
     """Parameters of one robot model. Static fields fix shapes; the rest may vary freely.
 
@@ -41,8 +41,8 @@ class Robot:
         self_pairs: i32[Q,2] circle pairs of bodies |i - j| >= 2 that must not overlap.
     """
 
-    name: str = struct.field(pytree_node=False)
-    n_trailers: int = struct.field(pytree_node=False)
+    name: str = pytree.static()
+    n_trailers: int = pytree.static()
     wheelbase: jax.Array
     link: jax.Array
     v_max: jax.Array

@@ -35,8 +35,8 @@ import weakref
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
+from mgmm_jax import pytree
 from mgmm_jax.robots.models import Robot, circle_centers
 from mgmm_jax.world.scene import Scene
 
@@ -45,7 +45,7 @@ BAND = 0.65  # metres; beyond this the grid holds BAND (enough for footprints + 
 _BUCKET = 64  # grid sides are rounded up to a multiple of this, so shapes stay few
 
 
-@struct.dataclass
+@pytree.dataclass
 class SdfGrid:
     """A scene's signed-distance grid (positive outside obstacles), sampled at nodes.
 
