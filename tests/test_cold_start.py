@@ -37,6 +37,14 @@ def test_reading_a_scene_needs_no_jax():
     assert _run(_loaded(f"mg.load_scene({str(scene)!r})")) == []
 
 
+def test_a_classical_plan_loads_no_flax_optax_or_matplotlib():
+    """DROMOS plans and verifies without the memory's (flax, optax) or the pictures'
+    (matplotlib) dependencies: they are a cold start's import time for nothing."""
+    scene = ROOT / "mgmm_jax" / "data" / "examples" / "random-4-000.json"
+    got = _run(_loaded(f"assert mg.plan(mg.load_scene({str(scene)!r})).solved"))
+    assert set(got) == {"jax", "jaxlib", "scipy"}
+
+
 def test_public_names_resolve_lazily():
     got = _run("""
 import json, mgmm_jax as mg
