@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mgmm_jax import pytree
-from mgmm_jax.world.scene import Circle, Scene
+from mgmm_jax.world.scene import Circle, Scene, edge_arrays
 
 CIRCLE_SIDES = 32
 POINT_BUCKET = 16384
@@ -117,21 +117,16 @@ def sample_polygons(polys, h: float) -> tuple[np.ndarray, np.ndarray]:
     Returns:
         (points f64[N,2], owner int[N]) with owner the polygon index of each point.
     """
-    polys = [np.asarray(p, dtype=np.float64) for p in polys]
-    if not polys:
+    if not len(polys):
         return np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
-    sizes = np.array([len(p) for p in polys])
+    a, b, sizes = edge_arrays(polys)
     first = np.cumsum(sizes) - sizes
     poly_of = np.repeat(np.arange(len(polys)), sizes)
-    nxt = np.arange(1, len(poly_of) + 1)
-    nxt[first + sizes - 1] = first
-    a = np.concatenate(polys)
-    b = a[nxt]
-    lo = np.stack([p.min(axis=0) for p in polys])
+    lo = np.minimum.reduceat(a, first, axis=0)
     # The grid is anchored at 0 after shifting each polygon next to the origin.
     base = np.floor(lo / h) * h - h
     q = a - base[poly_of]
-    qb = q[nxt]
+    qb = b - base[poly_of]
     qlo = np.minimum.reduceat(q, first, axis=0)
     qhi = np.maximum.reduceat(q, first, axis=0)
     npix = np.ceil(qhi.max(axis=1) / h).astype(np.int64) + 2

@@ -115,12 +115,8 @@ class Scene:
     def polygon_edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every edge of `polygons`, polygon after polygon: start points f64[E,2], end points
         f64[E,2], and the index of each polygon's first edge int[P] (read-only)."""
-        polys = self.polygons
-        if not polys:
-            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=np.intp)
-        a = np.concatenate(polys)
-        starts = np.cumsum([0] + [len(p) for p in polys[:-1]])
-        b = a[_next_vertex(np.array([len(p) for p in polys]))]
+        a, b, sizes = edge_arrays(self.polygons)
+        starts = np.cumsum(sizes) - sizes
         for arr in (a, b, starts):
             arr.flags.writeable = False
         return a, b, starts
@@ -204,13 +200,17 @@ def polygon_self_intersects(poly: np.ndarray) -> bool:
     return bool(polygons_self_intersect([poly])[0])
 
 
-def _next_vertex(sizes: np.ndarray) -> np.ndarray:
-    """For polygons of `sizes` vertices stored one after another: the index of each
-    vertex's successor (the last vertex of a polygon wraps to its first)."""
-    nxt = np.arange(1, int(np.sum(sizes)) + 1)
+def edge_arrays(polys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The closed polygons' edges, polygon after polygon: start points f64[E,2], end points
+    f64[E,2] (a polygon's last edge ends at its first vertex), vertex counts int[P]."""
+    sizes = np.array([len(p) for p in polys], dtype=np.intp)
+    if not len(sizes):
+        return np.zeros((0, 2)), np.zeros((0, 2)), sizes
+    a = np.concatenate([np.asarray(p, dtype=np.float64) for p in polys])
+    nxt = np.arange(1, len(a) + 1)
     ends = np.cumsum(sizes)
     nxt[ends - 1] = ends - sizes
-    return nxt
+    return a, a[nxt], sizes
 
 
 def polygons_self_intersect(polys) -> np.ndarray:
@@ -220,13 +220,10 @@ def polygons_self_intersect(polys) -> np.ndarray:
     their left end finds those pairs (a few per edge: published polygons have up to ~200
     short edges), and the exact test runs on them alone.
     """
-    polys = [np.asarray(p, dtype=np.float64) for p in polys]
     hit = np.zeros(len(polys), dtype=bool)
-    if not polys:
+    if not len(polys):
         return hit
-    sizes = np.array([len(p) for p in polys])
-    a = np.concatenate(polys)
-    b = a[_next_vertex(sizes)]
+    a, b, sizes = edge_arrays(polys)
     owner = np.repeat(np.arange(len(polys)), sizes)
     local = np.arange(len(a)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
     lo, hi = np.minimum(a, b), np.maximum(a, b)
