@@ -41,7 +41,9 @@ def test_a_classical_plan_loads_no_flax_optax_or_matplotlib():
     """DROMOS plans and verifies without the memory's (flax, optax) or the pictures'
     (matplotlib) dependencies: they are a cold start's import time for nothing."""
     scene = ROOT / "mgmm_jax" / "data" / "examples" / "random-4-000.json"
-    got = _run(_loaded(f"assert mg.plan(mg.load_scene({str(scene)!r})).solved"))
+    # A generous limit: this fresh process compiles inside it, on a machine that may be busy.
+    got = _run(_loaded(f"sol = mg.plan(mg.load_scene({str(scene)!r}), time_limit=600)\n"
+                       "assert sol.solved, sol.reason"))
     assert set(got) == {"jax", "jaxlib", "scipy"}
 
 

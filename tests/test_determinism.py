@@ -44,10 +44,11 @@ def _slowed(module, monkeypatch, factor: float = 3.0):
 ])
 def test_same_solution_on_a_slow_machine(planner, module, config, seed, maze_scene,
                                          monkeypatch):
-    fast = mg.plan(maze_scene, "car", planner, seed=seed, time_limit=120.0, config=config)
+    # Limits far above the runs (the slowed one too, on a busy machine): only iterations count.
+    fast = mg.plan(maze_scene, "car", planner, seed=seed, time_limit=600.0, config=config)
     assert fast.solved, fast.reason
     calls = _slowed(module, monkeypatch)
-    slow = mg.plan(maze_scene, "car", planner, seed=seed, time_limit=120.0, config=config)
+    slow = mg.plan(maze_scene, "car", planner, seed=seed, time_limit=600.0, config=config)
     assert slow.solved, slow.reason
     assert len(calls) == slow.stats["iterations"]  # the hook ran in every iteration
     np.testing.assert_array_equal(fast.states, slow.states)
