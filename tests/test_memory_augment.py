@@ -136,3 +136,19 @@ def test_sample_polygons_matches_per_polygon_reference(family):
         want = [_reference_samples(p, h) for p in polys]
         assert np.array_equal(pts, np.concatenate(want))
         assert np.array_equal(owner, np.repeat(np.arange(len(polys)), [len(w) for w in want]))
+
+
+def test_scene_geometry_same_with_the_wall_cache():
+    """A maze's fixed walls come from a cache after the first scene: the geometry is the
+    same as with an empty cache."""
+    from mgmm_jax.memory import raster
+    from mgmm_jax.world.families import make_family
+
+    scenes = [make_family("maze").sample(3, s) for s in (31, 32)]
+    raster._WALL_SAMPLES.clear()
+    cold = raster.scene_geometry(scenes[1])
+    assert raster._WALL_SAMPLES  # the walls were cached
+    raster.scene_geometry(scenes[0])
+    warm = raster.scene_geometry(scenes[1])
+    for a, b in zip(jax.tree_util.tree_leaves(cold), jax.tree_util.tree_leaves(warm)):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
