@@ -28,9 +28,9 @@ class ExactWorld:
         self.space = pymunk.Space()
         body = self.space.static_body
         shapes = []
-        for poly in scene.polygons:
-            for a, b in zip(poly, np.roll(poly, -1, axis=0)):
-                shapes.append(pymunk.Segment(body, tuple(a), tuple(b), 0.0))
+        starts, ends, _ = scene.polygon_edges
+        for a, b in zip(starts, ends):
+            shapes.append(pymunk.Segment(body, tuple(a), tuple(b), 0.0))
         for cx, cy, r in scene.circles:
             shapes.append(pymunk.Circle(body, r, (cx, cy)))
         self.space.add(*shapes)
