@@ -226,5 +226,27 @@ def _preflight(scene, robot_name: str) -> None:
     check_goals(scene, scene_sdf(scene), robot)
 
 
+def exit_without_teardown(code: int) -> None:
+    """End the command with `code`, skipping the interpreter's teardown.
+
+    Freeing jax's and XLA's objects module by module at exit took 0.3-0.4 s of a cold 3 s
+    run (docs/performance.md). Every file the command writes is complete by now (they are
+    written atomically and closed), and JAX writes its persistent cache when it compiles;
+    the atexit handlers still run (logging's flush among them), then the buffered streams
+    are flushed and the process ends.
+    """
+    import atexit
+
+    try:
+        atexit._run_exitfuncs()
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    exit_without_teardown(main())

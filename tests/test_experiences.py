@@ -12,8 +12,9 @@ import pytest
 from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import EnvExperiences, cell_pairs, cell_points, shard_path
 from mgmm_jax.memory.experiences import (
-    METHOD_FAILED, METHOD_ROLLOUT, check_points, env_experiences, folder_scenes,
-    generated_scenes, make_experiences, scene_seeds)
+    METHOD_FAILED, METHOD_REVERSE, METHOD_ROLLOUT, ExperienceConfig, _goal_squares,
+    _reverse_round, check_points, env_experiences, folder_scenes, generated_scenes,
+    make_experiences, scene_seeds)
 from mgmm_jax.planning.solution import Solution, path_length, verify
 from mgmm_jax.robots.models import make_robot
 from mgmm_jax.world.scene import Scene, load_scene, save_scene
@@ -74,6 +75,55 @@ def test_no_long_detours(generated, example):
         assert np.all(np.isfinite(ex.reference))
         assert np.median(ratio) < 1.1 and ratio.max() < 2.0
         assert (ex.method == METHOD_ROLLOUT).mean() >= 0.5
+
+
+def _check_exact(scene, traj, start, square):
+    s, u, dt = traj
+    sol = Solution("pair", "experience", "car", True, s, u, dt, [0], [len(s) - 1],
+                   path_length(s), 0.0)
+    res = verify(_one_goal(scene, start, square), sol, make_robot("car"), exact_only=True)
+    assert res.ok, res.reason
+
+
+def test_reverse_round(example):
+    """A pair that failed, or came out much longer than its reverse, is driven again along
+    the reversed b -> a path; the new trajectory passes the referee and is about as long as
+    the reverse. With reverse_gain=0 nothing changes."""
+    import jax
+
+    from mgmm_jax.world.sdf import scene_sdf
+
+    scene, (ex, trajs, starts, _) = example
+    points, pairs = cell_points(CELL), cell_pairs(4)
+    squares = _goal_squares(scene, points)
+    sdf, robot = scene_sdf(scene), make_robot("car")
+    rev = {(int(a), int(b)): i for i, (a, b) in enumerate(pairs)}
+    solved = [k for k in range(len(pairs)) if ex.ok[k] and ex.ok[rev[tuple(pairs[k][::-1])]]]
+    failed, longer = solved[0], solved[1]
+    t2, m2, s2 = list(trajs), ex.method.copy(), starts.copy()
+    t2[failed], m2[failed] = None, METHOD_FAILED
+    # A fake detour: the same start, a zig-zag three times as long (never checked: it must
+    # be replaced).
+    s, u, dt = trajs[longer]
+    zig = np.repeat(s, 3, axis=0)
+    zig[1::3, 0] += 5.0
+    t2[longer] = (zig, u, dt)
+    before = list(t2)
+    _reverse_round(scene, sdf, robot, pairs, points, before, m2.copy(), s2.copy(), squares,
+                   jax.random.PRNGKey(0), ExperienceConfig(reverse_gain=0.0),
+                   np.random.default_rng(0))
+    assert before[failed] is None and before[longer] is t2[longer]
+    _reverse_round(scene, sdf, robot, pairs, points, t2, m2, s2, squares, jax.random.PRNGKey(0),
+                   ExperienceConfig(), np.random.default_rng(0))
+    for k in (failed, longer):
+        assert m2[k] == METHOD_REVERSE and t2[k] is not None
+        a, b = pairs[k]
+        np.testing.assert_allclose(t2[k][0][0, :2], points[a], atol=1e-6)
+        _check_exact(scene, t2[k], s2[k], squares[b])
+        back = trajs[rev[(int(b), int(a))]][0]
+        assert path_length(t2[k][0]) <= 1.2 * path_length(back) + 1.0
+    for k in set(range(len(pairs))) - {failed, longer}:  # the others are left alone
+        assert (t2[k] is trajs[k]) or m2[k] == METHOD_REVERSE
 
 
 def test_points_checked():

@@ -27,12 +27,17 @@ One environment is made in batches, not one search at a time:
    a hard spot near a is passed once for all of a's pairs), and one pair per source
    point per round falls back to the real grouped search of DROMOS (`grouped_search` on a
    one-goal scene start=a, goal=b, guided by the shared roadmap restricted to goal b),
-   checked the same way; pairs that still fail are kept as `ok=False`.
+   checked the same way; pairs that still fail are kept as `ok=False`;
+5. a pair longer than `reverse_gain` times its reverse b -> a (or failed where b -> a
+   arrived) is driven once more, along the reversed b -> a path (`_reverse_round`): the
+   optimal lengths of the two are equal, so the longer one took a detour. The shorter car
+   that passes the check is kept.
 
 `method` records which way each path was made (METHOD_NAMES).
 
 No long detours: rollout paths follow the car-drivable roadmap's shortest path by
-construction; a continuation's prefix must stay within `prefix_detour` of the path's length
+construction; no pair is left more than `reverse_gain` times longer than its reverse where
+the reverse-guided car arrives; a continuation's prefix must stay within `prefix_detour` of the path's length
 to where it joins; search paths are the longest (measured in
 experiments/experience_quality.py, ratio length / reference). The stored path is the
 trajectory's xy polyline (no loop trimming: a trimmed trajectory would no longer be
@@ -86,9 +91,9 @@ from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene, load_scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid, certify, pad_pow2, scene_sdf, sdf_lookup
 
-METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_PREFIX = 0, 1, 2, 3
+METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_PREFIX, METHOD_REVERSE = 0, 1, 2, 3, 4
 METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search",
-                METHOD_PREFIX: "prefix+rollout"}
+                METHOD_PREFIX: "prefix+rollout", METHOD_REVERSE: "reverse-guided"}
 METHOD_GAVE_UP = 255  # internal: the search failed too (recorded as METHOD_FAILED)
 POINT_TOL = 1e-3  # metres: a scene's start/goal centre "is" a cell point within this
 GOAL_HALF = 1.0  # half side of a point's goal square when a scene gives none
@@ -123,6 +128,10 @@ class ExperienceConfig:
             solved same-source trajectory (see `_continue_pairs`), each followed by one
             fallback search per source point.
         search: the fallback grouped search; search_time (s) per pair.
+        reverse_gain: a pair whose trajectory is longer than `reverse_gain` times its
+            reverse's (b -> a), or that failed where its reverse did not, is driven again
+            along the reversed b -> a path (`_reverse_round`); the shorter one that passes
+            the check is kept. 0 turns the round off.
     """
 
     roadmap: RoadmapConfig = RoadmapConfig()
@@ -144,6 +153,7 @@ class ExperienceConfig:
     steer: SteerConfig = SteerConfig(arrive=0.5, slow_clearance=0.2, jitter=0.05, reverse=0.0)
     search: SearchConfig = SearchConfig()
     search_time: float = 3.0
+    reverse_gain: float = 1.0
 
 
 # --------------------------------------------------------------------------- environments
@@ -600,6 +610,44 @@ def _fallback(scene: Scene, sdf: SdfGrid, robot: Robot, rm: Roadmap, squares, a:
     return s, u.astype(np.float64), dt.astype(np.float64)
 
 
+def _reverse_round(scene, sdf, robot, pairs, points, trajs, method, starts, squares, key,
+                   cfg: ExperienceConfig, rng) -> None:
+    """Drive a -> b again along the reversed b -> a path where b -> a came out shorter.
+
+    The optimal a -> b and b -> a lengths are equal (a path driven backwards is the same
+    geometry), so a pair much longer than its reverse took a detour that the reverse did
+    not (a roadmap path the car could not follow closely, a continuation, a fallback
+    search). Every such pair, and every failed pair whose reverse arrived, follows the b ->
+    a trajectory's xy path reversed, from rest at a (all replicas, one batched rollout);
+    the car that arrives, passes the check and is shorter replaces the pair's trajectory
+    (METHOD_REVERSE). Updates trajs, method and starts in place.
+    """
+    if not cfg.reverse_gain:
+        return
+    k = len(pairs)
+    rev = np.full(k, -1, np.int64)
+    index = {(int(a), int(b)): i for i, (a, b) in enumerate(pairs)}
+    for i, (a, b) in enumerate(pairs):
+        rev[i] = index.get((int(b), int(a)), -1)
+    length = np.array([path_length(t[0]) if t is not None else np.inf for t in trajs])
+    todo = [i for i in range(k) if rev[i] >= 0 and np.isfinite(length[rev[i]])
+            and length[i] > cfg.reverse_gain * length[rev[i]]]
+    if not todo:
+        return
+    # The reversed b -> a path ends inside a's goal square: start it at a itself.
+    lines = [np.concatenate([points[pairs[i, 0]][None], trajs[rev[i]][0][::-1, :2]])
+             for i in todo]
+    src = points[pairs[todo, 0]]
+    toward = np.stack([_resample(ln, 0.5)[min(3, len(_resample(ln, 0.5)) - 1)] for ln in lines])
+    rep_start = np.stack([_start_states(sdf, scene, robot, src, toward if sg > 0
+                                        else 2.0 * src - toward) for sg, _ in cfg.replicas])
+    ok, got, got_start = _best_replica(scene, sdf, robot, rep_start, lines, pairs[todo, 1],
+                                       squares, key, cfg, rng)
+    for j, i in enumerate(todo):
+        if ok[j] and path_length(got[j][0]) < length[i]:
+            trajs[i], method[i], starts[i] = got[j], METHOD_REVERSE, got_start[j]
+
+
 def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str | Robot = "car",
                     cfg: ExperienceConfig = ExperienceConfig(), return_trajectories: bool = False):
     """Every ordered pair's trajectory in one environment (the per-task function).
@@ -684,6 +732,8 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
             else:
                 method[i] = METHOD_GAVE_UP
     method[method == METHOD_GAVE_UP] = METHOD_FAILED
+    _reverse_round(scene, sdf, robot, pairs, points, trajs, method, starts, squares,
+                   jax.random.fold_in(key, 1000), cfg, rng)
     ok = method != METHOD_FAILED
     length = np.array([path_length(t[0]) if t is not None else np.nan for t in trajs])
     paths = tuple(t[0][:, :2].copy() if t is not None else np.zeros((0, 2)) for t in trajs)
