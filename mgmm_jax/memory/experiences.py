@@ -36,9 +36,9 @@ One environment is made in batches, not one search at a time:
 `method` records which way each path was made (METHOD_NAMES).
 
 No long detours: rollout paths follow the car-drivable roadmap's shortest path by
-construction; no pair is left more than `reverse_gain` times longer than its reverse where
-the reverse-guided car arrives; a continuation's prefix must stay within `prefix_detour` of the path's length
-to where it joins; search paths are the longest (measured in
+construction; a continuation's prefix must stay within `prefix_detour` of the path's length
+to where it joins; a pair longer than its reverse is driven again along the reverse's path
+(step 5); search paths are the longest (measured in
 experiments/experience_quality.py, ratio length / reference). The stored path is the
 trajectory's xy polyline (no loop trimming: a trimmed trajectory would no longer be
 dynamically feasible).
@@ -615,9 +615,9 @@ def _reverse_round(scene, sdf, robot, pairs, points, trajs, method, starts, squa
     """Drive a -> b again along the reversed b -> a path where b -> a came out shorter.
 
     The optimal a -> b and b -> a lengths are equal (a path driven backwards is the same
-    geometry), so a pair much longer than its reverse took a detour that the reverse did
-    not (a roadmap path the car could not follow closely, a continuation, a fallback
-    search). Every such pair, and every failed pair whose reverse arrived, follows the b ->
+    geometry), so a pair longer than `reverse_gain` times its reverse took a detour that the
+    reverse did not (a roadmap path the car could not follow closely, a continuation, a
+    fallback search). Every such pair, and every failed pair whose reverse arrived, follows the b ->
     a trajectory's xy path reversed, from rest at a (all replicas, one batched rollout);
     the car that arrives, passes the check and is shorter replaces the pair's trajectory
     (METHOD_REVERSE). Updates trajs, method and starts in place.
