@@ -88,7 +88,7 @@ def _check_exact(scene, traj, start, square):
 def test_reverse_round(example):
     """A pair that failed, or came out much longer than its reverse, is driven again along
     the reversed b -> a path; the new trajectory passes the referee and is about as long as
-    the reverse. With reverse_gain=0 nothing changes."""
+    the reverse. With the default reverse_gain=0 nothing changes."""
     import jax
 
     from mgmm_jax.world.sdf import scene_sdf
@@ -110,11 +110,10 @@ def test_reverse_round(example):
     t2[longer] = (zig, u, dt)
     before = list(t2)
     _reverse_round(scene, sdf, robot, pairs, points, before, m2.copy(), s2.copy(), squares,
-                   jax.random.PRNGKey(0), ExperienceConfig(reverse_gain=0.0),
-                   np.random.default_rng(0))
-    assert before[failed] is None and before[longer] is t2[longer]
+                   jax.random.PRNGKey(0), ExperienceConfig(), np.random.default_rng(0))
+    assert before[failed] is None and before[longer] is t2[longer]  # off by default
     _reverse_round(scene, sdf, robot, pairs, points, t2, m2, s2, squares, jax.random.PRNGKey(0),
-                   ExperienceConfig(), np.random.default_rng(0))
+                   ExperienceConfig(reverse_gain=1.0), np.random.default_rng(0))
     for k in (failed, longer):
         assert m2[k] == METHOD_REVERSE and t2[k] is not None
         a, b = pairs[k]

@@ -28,17 +28,17 @@ One environment is made in batches, not one search at a time:
    point per round falls back to the real grouped search of DROMOS (`grouped_search` on a
    one-goal scene start=a, goal=b, guided by the shared roadmap restricted to goal b),
    checked the same way; pairs that still fail are kept as `ok=False`;
-5. a pair longer than `reverse_gain` times its reverse b -> a (or failed where b -> a
-   arrived) is driven once more, along the reversed b -> a path (`_reverse_round`): the
-   optimal lengths of the two are equal, so the longer one took a detour. The shorter car
-   that passes the check is kept.
+5. optionally (`reverse_gain` > 0; off by default), a pair longer than `reverse_gain` times
+   its reverse b -> a (or failed where b -> a arrived) is driven once more, along the
+   reversed b -> a path (`_reverse_round`): the optimal lengths of the two are equal, so the
+   longer one took a detour. The shorter car that passes the check is kept.
 
 `method` records which way each path was made (METHOD_NAMES).
 
 No long detours: rollout paths follow the car-drivable roadmap's shortest path by
 construction; a continuation's prefix must stay within `prefix_detour` of the path's length
-to where it joins; a pair longer than its reverse is driven again along the reverse's path
-(step 5); search paths are the longest (measured in
+to where it joins; with step 5, a pair longer than its reverse is driven again along the
+reverse's path; search paths are the longest (measured in
 experiments/experience_quality.py, ratio length / reference). The stored path is the
 trajectory's xy polyline (no loop trimming: a trimmed trajectory would no longer be
 dynamically feasible).
@@ -131,7 +131,11 @@ class ExperienceConfig:
         reverse_gain: a pair whose trajectory is longer than `reverse_gain` times its
             reverse's (b -> a), or that failed where its reverse did not, is driven again
             along the reversed b -> a path (`_reverse_round`); the shorter one that passes
-            the check is kept. 0 turns the round off.
+            the check is kept. 0 (the default) turns the round off. Measured with 1.0 on the
+            4-point cells (README, "Motion memory"): the planned lengths agree better with
+            themselves and the memory ranks pairs better, but MGMM guided by such a
+            memory searched longer (random-4 1.10x, storage-4 1.17x its time, storage-4
+            97 % solved), so the shipped memories are made without it.
     """
 
     roadmap: RoadmapConfig = RoadmapConfig()
@@ -153,7 +157,7 @@ class ExperienceConfig:
     steer: SteerConfig = SteerConfig(arrive=0.5, slow_clearance=0.2, jitter=0.05, reverse=0.0)
     search: SearchConfig = SearchConfig()
     search_time: float = 3.0
-    reverse_gain: float = 1.0
+    reverse_gain: float = 0.0
 
 
 # --------------------------------------------------------------------------- environments
