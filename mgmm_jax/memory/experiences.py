@@ -285,6 +285,29 @@ def _start_states(sdf: SdfGrid, scene: Scene, robot: Robot, xy: np.ndarray,
     return out
 
 
+def _facing(line: np.ndarray, ahead: float = 1.5, spacing: float = 0.5) -> np.ndarray:
+    """f64[2]: the point `ahead` m along the polyline (its end when shorter), which a car at
+    rest at the line's start is set to face."""
+    pts = _resample(line, spacing)
+    return pts[min(int(round(ahead / spacing)), len(pts) - 1)]
+
+
+def _replica_starts(sdf: SdfGrid, scene: Scene, robot: Robot, src: np.ndarray,
+                    toward: np.ndarray, replicas, forward: np.ndarray | None = None):
+    """f64[R,M,dx]: every replica's start state at rest at src (`_start_states`), facing
+    `toward` for the replicas that start forward (`forward`, when already made), with the
+    rear toward it for those that start backward."""
+    if forward is None:
+        forward = _start_states(sdf, scene, robot, src, toward)
+    backward = None
+    out = []
+    for sign, _ in replicas:
+        if sign <= 0 and backward is None:
+            backward = _start_states(sdf, scene, robot, src, 2.0 * src - toward)
+        out.append(forward if sign > 0 else backward)
+    return np.stack(out)
+
+
 def drivable_clearance(robot: Robot, sdf: SdfGrid, cfg: ExperienceConfig) -> float:
     """Centre-line clearance (m) a path needs for the car to drive along it under the
     steering kernel's certificate: the footprint circles' lateral reach plus their radius,
@@ -642,9 +665,8 @@ def _reverse_round(scene, sdf, robot, pairs, points, trajs, method, starts, squa
     lines = [np.concatenate([points[pairs[i, 0]][None], trajs[rev[i]][0][::-1, :2]])
              for i in todo]
     src = points[pairs[todo, 0]]
-    toward = np.stack([_resample(ln, 0.5)[min(3, len(_resample(ln, 0.5)) - 1)] for ln in lines])
-    rep_start = np.stack([_start_states(sdf, scene, robot, src, toward if sg > 0
-                                        else 2.0 * src - toward) for sg, _ in cfg.replicas])
+    rep_start = _replica_starts(sdf, scene, robot, src, np.stack([_facing(ln) for ln in lines]),
+                                cfg.replicas)
     ok, got, got_start = _best_replica(scene, sdf, robot, rep_start, lines, pairs[todo, 1],
                                        squares, key, cfg, rng)
     for j, i in enumerate(todo):
@@ -690,8 +712,8 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
 
     # Start states: at rest at a, facing the path ~1.5 m ahead (b if disconnected), or with
     # the rear toward it for the replicas that start driving backward.
-    toward = np.stack([_resample(ln, 0.5)[min(3, len(_resample(ln, 0.5)) - 1)]
-                       if ln is not None else points[b] for ln, (_, b) in zip(lines, pairs)])
+    toward = np.stack([_facing(ln) if ln is not None else points[b]
+                       for ln, (_, b) in zip(lines, pairs)])
     src = points[pairs[:, 0]]
     starts = _start_states(sdf, scene, robot, src, toward)
     method = np.zeros(k, np.uint8)
@@ -700,8 +722,8 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
     reps = cfg.replicas
     key = jax.random.PRNGKey(int(rng.integers(2**31)))
     if len(can):
-        rep_start = np.stack([starts[can] if sg > 0 else _start_states(
-            sdf, scene, robot, src[can], 2.0 * src[can] - toward[can]) for sg, _ in reps])
+        rep_start = _replica_starts(sdf, scene, robot, src[can], toward[can], reps,
+                                    forward=starts[can])
         home, got, got_start = _best_replica(scene, sdf, robot, rep_start,
                                              [lines[i] for i in can], pairs[can, 1], squares,
                                              jax.random.fold_in(key, 0), cfg, rng)
