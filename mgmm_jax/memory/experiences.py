@@ -644,10 +644,10 @@ def _reverse_round(scene, sdf, robot, pairs, points, trajs, method, starts, squa
     The optimal a -> b and b -> a lengths are equal (a path driven backwards is the same
     geometry), so a pair longer than `reverse_gain` times its reverse took a detour that the
     reverse did not (a roadmap path the car could not follow closely, a continuation, a
-    fallback search). Every such pair, and every failed pair whose reverse arrived, follows the b ->
-    a trajectory's xy path reversed, from rest at a (all replicas, one batched rollout);
-    the car that arrives, passes the check and is shorter replaces the pair's trajectory
-    (METHOD_REVERSE). Updates trajs, method and starts in place.
+    fallback search). Every such pair, and every failed pair whose reverse arrived, follows
+    the b -> a trajectory's xy path reversed, from rest at a (all replicas, one batched
+    rollout); the car that arrives, passes the check and is shorter replaces the pair's
+    trajectory (METHOD_REVERSE). Updates trajs, method and starts in place.
     """
     if not cfg.reverse_gain:
         return
