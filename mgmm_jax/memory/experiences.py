@@ -124,9 +124,9 @@ class ExperienceConfig:
             path in the one batched rollout; the pair keeps the shortest that arrives. A
             car that starts backward starts with its rear toward the path: some hairpins
             and gaps are taken only that way.
-        prefix_rounds, prefix_tol, prefix_gain, prefix_detour: rounds of continuing the pairs left from a
-            solved same-source trajectory (see `_continue_pairs`), each followed by one
-            fallback search per source point.
+        prefix_rounds, prefix_tol, prefix_gain, prefix_detour: rounds of continuing the pairs
+            left from a solved same-source trajectory (see `_continue_pairs`), each followed
+            by one fallback search per source point.
         search: the fallback grouped search; search_time (s) per pair.
         reverse_gain: a pair whose trajectory is longer than `reverse_gain` times its
             reverse's (b -> a), or that failed where its reverse did not, is driven again
