@@ -17,8 +17,12 @@ How it is computed: the (tile, segment) pairs whose 8 x 8-node tile lies within 
 segment are evaluated by one jitted kernel in fixed chunks of `PAIR_CHUNK` pairs (one
 compiled shape for every scene) and scatter-min'ed into the tiles; the sign comes
 from one scanline pass over all polygons (the host finds where each edge crosses each grid
-row; a kernel scatters the crossings and sums them along the rows, `_finish`). Measured on published 16-point scenes at h = 0.05
-(1088^2 nodes): 21-30 ms per scene, storage the dearest (2356 segments).
+row; a kernel scatters the crossings and sums them along the rows, `_finish`). A pair whose
+segment is, at the tile's centre, more than a tile diagonal farther than the tile's nearest
+segment cannot hold any node's minimum and is dropped (15-20 % of the pairs on published
+scenes, whose curved polygons come in 2-3 cm edges). Measured on published scenes of 6 cells
+at h = 0.05 (1088^2 nodes), two processes pinned one per core: median 23 ms per scene
+(35.5 ms before the culling and the flat [pairs, 64] kernel layout).
 
 Why not rasterize + `scipy.ndimage.distance_transform_edt`: measured on a curve-16 scene it
 took 57 ms at h = 0.1 and 175 ms at h = 0.05, and the raster adds up to h/sqrt(2) + h/8 to
@@ -93,7 +97,9 @@ def _segments(scene: Scene) -> np.ndarray:
 
 
 def _tile_pairs(segs: np.ndarray, origin, cell: float, n_tiles_xy):
-    """(tile, segment) pairs whose tile lies within BAND of the segment."""
+    """The (tile, segment) pairs whose tile lies within BAND of the segment: tile index
+    int[K], node (0, 0) of the tile minus the segment's start f64[K, 2], and the segment's
+    direction f64[K, 2]."""
     tx, ty = n_tiles_xy
     span = _TILE * cell
     lo = np.minimum(segs[:, 0], segs[:, 1]) - BAND - origin
@@ -106,50 +112,65 @@ def _tile_pairs(segs: np.ndarray, origin, cell: float, n_tiles_xy):
     k = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
     gx = i0[seg, 0] + k % nx[seg]
     gy = i0[seg, 1] + k // nx[seg]
-    # Keep tiles whose centre is within BAND + half-diagonal of the segment (a pair beyond
-    # that only holds distances >= BAND, the grid's clamp: dropping it changes nothing).
-    a = segs[:, 0]
-    d = segs[:, 1] - a
+    # Keep tiles whose centre is within BAND + hd of the segment, hd the half-diagonal of
+    # the tile's nodes (a pair beyond that only holds distances >= BAND, the grid's clamp:
+    # dropping it changes nothing).
+    a = segs[:, 0] - origin
+    d = segs[:, 1] - segs[:, 0]
     inv = 1.0 / np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
-    px = origin[0] + span * (gx + 0.5) - cell / 2 - a[seg, 0]
-    py = origin[1] + span * (gy + 0.5) - cell / 2 - a[seg, 1]
+    ox = span * gx - a[seg, 0]  # node (0, 0) of the tile, from the segment's start
+    oy = span * gy - a[seg, 1]
     dx, dy = d[seg, 0], d[seg, 1]
+    half = 0.5 * (span - cell)  # the tile's centre, from its node (0, 0)
+    px, py = ox + half, oy + half
     t = np.clip((px * dx + py * dy) * inv[seg], 0.0, 1.0)
     px -= t * dx
     py -= t * dy
-    near = px * px + py * py <= (BAND + span / math.sqrt(2)) ** 2
-    return gy[near] * tx + gx[near], seg[near]
+    e2 = px * px + py * py
+    hd = (span - cell) / math.sqrt(2)
+    near = np.flatnonzero(e2 <= (BAND + hd + 1e-6) ** 2)
+    tile, e = gy[near] * tx + gx[near], np.sqrt(e2[near])
+    # Drop the pairs that cannot hold a tile node's minimum: every node lies within `hd`
+    # of the tile's centre, so a segment whose centre distance exceeds the tile's nearest
+    # by more than 2 hd is farther than that one from every node (published polygons are
+    # tessellated in 2-3 cm edges, so a tile near a curve sees dozens of them: 15-20 % of
+    # the pairs go).
+    nearest = np.full(tx * ty, np.inf)
+    np.minimum.at(nearest, tile, e)
+    keep = e <= nearest[tile] + 2 * hd + 1e-6
+    near = near[keep]
+    return tile[keep], np.stack([ox[near], oy[near]], axis=1), np.stack([dx[near], dy[near]], axis=1)
 
 
 PAIR_CHUNK = 8192  # (tile, segment) pairs per kernel call: one compiled shape for every scene
 
 
-@functools.partial(jax.jit, donate_argnums=(4,))
-def _tile_sq_distances(tile_xy, segs, tile_id, cell, acc):
+@functools.partial(jax.jit, donate_argnums=(3,))
+def _tile_sq_distances(offset, seg_d, tile_id, acc, cell):
     """Fold one chunk of (tile, segment) pairs into the per-node squared minimum distance.
 
     Args:
-        tile_xy: f32[C,2] world position of node (0, 0) of each pair's tile.
-        segs: f32[C,2,2] the pair's segment.
+        offset: f32[C,2] node (0, 0) of each pair's tile minus its segment's start.
+        seg_d: f32[C,3] the segment's direction (dx, dy) and 1 / |d|^2.
         tile_id: i32[C] tile index; index n_tiles marks padding.
-        cell: f32[] node spacing.
         acc: f32[n_tiles + 1, T*T] squared distances so far (BAND squared at first);
             donated, so the update is in place.
+        cell: f32[] node spacing.
 
     Returns:
         f32[n_tiles + 1, T*T].
     """
-    j = jnp.arange(_TILE, dtype=jnp.float32) * cell
-    px = tile_xy[:, 0, None, None] + j[None, None, :] - segs[:, 0, 0, None, None]
-    py = tile_xy[:, 1, None, None] + j[None, :, None] - segs[:, 0, 1, None, None]
-    d = segs[:, 1] - segs[:, 0]
-    dd = jnp.maximum(jnp.sum(d * d, axis=-1), 1e-12)[:, None, None]
-    t = jnp.clip((px * d[:, 0, None, None] + py * d[:, 1, None, None]) / dd, 0.0, 1.0)
-    qx = px - t * d[:, 0, None, None]
-    qy = py - t * d[:, 1, None, None]
-    # Squared distances: the square root is taken once per node, on the host, at the end.
-    e2 = (qx * qx + qy * qy).reshape(qx.shape[0], -1)
-    return acc.at[tile_id].min(e2)
+    # Nodes flattened row by row (x fastest): one [C, 64] layout for every intermediate,
+    # which XLA:CPU fuses and vectorizes ~1.3x faster than [C, 8, 8] broadcasts.
+    j = jnp.arange(_TILE * _TILE)
+    px = offset[:, 0, None] + (j % _TILE).astype(jnp.float32) * cell
+    py = offset[:, 1, None] + (j // _TILE).astype(jnp.float32) * cell
+    dx, dy = seg_d[:, 0, None], seg_d[:, 1, None]
+    t = jnp.clip((px * dx + py * dy) * seg_d[:, 2, None], 0.0, 1.0)
+    qx = px - t * dx
+    qy = py - t * dy
+    # Squared distances: the square root is taken once per node, at the end.
+    return acc.at[tile_id].min(qx * qx + qy * qy)
 
 
 def _crossings(scene: Scene, origin, cell: float, shape):
@@ -165,9 +186,8 @@ def _crossings(scene: Scene, origin, cell: float, shape):
     if not len(a):
         return np.zeros(0, np.int64), np.zeros(0, np.float32)
     sizes = np.diff(np.append(starts, len(a)))
-    clockwise = np.array([np.dot(p[:, 0], np.roll(p[:, 1], -1)) - np.dot(np.roll(p[:, 0], -1),
-                                                                         p[:, 1]) < 0
-                          for p in scene.polygons])
+    # Twice each polygon's signed area (shoelace over its edges): negative when clockwise.
+    clockwise = np.add.reduceat(a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1], starts) < 0
     # A clockwise polygon is walked backwards: each of its edges from its end to its start.
     flip = np.repeat(clockwise, sizes)[:, None]
     a, b = np.where(flip, b, a), np.where(flip, a, b)
@@ -190,6 +210,18 @@ def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
     idx, sign = _crossings(scene, origin, cell, shape)
     toggles = np.bincount(idx, weights=sign, minlength=h * (w + 1))
     return np.cumsum(toggles.reshape(h, w + 1)[:, :w], axis=1) > 0.5
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _full_acc(rows):
+    """f32[rows, T*T] of BAND squared, made by one compiled call (an eager `jnp.full` costs
+    a few dispatches more)."""
+    return jnp.full((rows, _TILE * _TILE), BAND * BAND, dtype=jnp.float32)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _zero_toggles(n):
+    return jnp.zeros(n, jnp.float32)
 
 
 CROSS_CHUNK = 32768  # scanline crossings per scatter call: one compiled shape
@@ -228,22 +260,24 @@ def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> jax.A
     tx, ty = w // _TILE, h // _TILE
     n_tiles = tx * ty
     segs = _segments(scene)
-    tile, seg = _tile_pairs(segs, origin, cell, (tx, ty))
+    tile, offset_k, d = _tile_pairs(segs, origin, cell, (tx, ty))
     # The pairs go through the kernel in chunks of one fixed size: the pair count differs
     # from scene to scene (20-50k on published scenes), and padding it to buckets compiled
     # a new shape for about one scene in ten (0.5 s each).
-    n = max(-(-len(tile) // PAIR_CHUNK), 1) * PAIR_CHUNK
+    k = len(tile)
+    n = max(-(-k // PAIR_CHUNK), 1) * PAIR_CHUNK
     tile_id = np.full(n, n_tiles, dtype=np.int32)
-    tile_id[: len(tile)] = tile
-    seg_arr = np.zeros((n, 2, 2), dtype=np.float32)
-    seg_arr[: len(seg)] = segs[seg] - origin  # local coordinates keep float32 precise
-    tile_xy = np.zeros((n, 2), dtype=np.float32)
-    tile_xy[: len(tile)] = np.stack([tile % tx, tile // tx], axis=1) * (_TILE * cell)
-    acc = jnp.full((n_tiles + 1, _TILE * _TILE), BAND * BAND, dtype=jnp.float32)
-    c = jnp.float32(cell)
+    tile_id[:k] = tile
+    offset = np.zeros((n, 2), dtype=np.float32)  # local to the segment: float32 stays precise
+    offset[:k] = offset_k
+    seg_d = np.zeros((n, 3), dtype=np.float32)
+    seg_d[:k, :2] = d
+    seg_d[:k, 2] = 1.0 / np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+    acc = _full_acc(n_tiles + 1)
+    c = np.float32(cell)
     for a in range(0, n, PAIR_CHUNK):
         b = a + PAIR_CHUNK
-        acc = _tile_sq_distances(tile_xy[a:b], seg_arr[a:b], tile_id[a:b], c, acc)
+        acc = _tile_sq_distances(offset[a:b], seg_d[a:b], tile_id[a:b], acc, c)
     # The sign: scanline crossings scattered on the device, in chunks of one size too.
     idx, sign = _crossings(scene, origin, cell, shape)
     m = max(-(-len(idx) // CROSS_CHUNK), 1) * CROSS_CHUNK
@@ -251,7 +285,7 @@ def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> jax.A
     idx_p[: len(idx)] = idx
     sign_p = np.zeros(m, dtype=np.float32)
     sign_p[: len(sign)] = sign
-    toggles = jnp.zeros(h * (w + 1) + 1, jnp.float32)
+    toggles = _zero_toggles(h * (w + 1) + 1)
     for a in range(0, m, CROSS_CHUNK):
         b = a + CROSS_CHUNK
         toggles = _add_crossings(toggles, idx_p[a:b], sign_p[a:b])
