@@ -28,7 +28,7 @@ import numpy as np
 
 from mgmm_jax.atomic import write_text_atomic
 from mgmm_jax.errors import SolutionError
-from mgmm_jax.robots.models import Robot, make_robot, rk4, robot_from_params
+from mgmm_jax.robots.models import Robot, make_robot, rk4_columns, robot_from_params
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import certify, scene_sdf
@@ -326,15 +326,15 @@ class VerifyResult:
 
 def substates(robot: Robot, states, controls, dt, n: int = SUBSTEPS) -> np.ndarray:
     """f64[n, T, dx]: the state after j/n of every step, j = 1..n, integrated from each
-    recorded state in float64 RK4."""
-    rnp = robot.to_numpy()
-    s = np.asarray(states[:-1], dtype=np.float64)
-    h = np.asarray(dt, dtype=np.float64) / n
+    recorded state in float64 RK4 (`rk4_columns`: the numbers of `rk4`, column-wise)."""
+    s = np.array(np.asarray(states[:-1], dtype=np.float64).T)  # [dx, T]
+    u = np.ascontiguousarray(np.asarray(controls, dtype=np.float64).reshape(-1, 2).T)
+    h = np.asarray(dt, dtype=np.float64).reshape(-1) / n
     out = np.empty((n, *s.shape))
     for j in range(n):
-        s = rk4(rnp, s, controls, h, xp=np)
+        s = rk4_columns(robot, s, u, h)
         out[j] = s
-    return out
+    return out.transpose(0, 2, 1)
 
 
 def verify(scene: Scene, solution: Solution, robot: Robot | None = None,

@@ -309,6 +309,45 @@ def rk4(robot: Robot, s, u, dt, n_sub: int = 1, xp=jnp, trig0=None):
     return s
 
 
+def rk4_columns(robot: Robot, s: np.ndarray, u: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """`rk4` (one sub-step, float64 numpy) on states stored column-wise, the verifier's
+    hot loop: the same operations in the same order, so the same numbers bit for bit, in
+    about 3x fewer numpy calls (no per-stage `stack`, whole-array stage updates).
+
+    Args:
+        s: f64[dx, T] states, one column each; u: f64[2, T] controls (a, omega);
+        h: f64[T] step durations.
+
+    Returns:
+        f64[dx, T].
+    """
+    wheelbase, link = float(robot.wheelbase), float(robot.link)
+
+    def deriv(x):
+        theta, psi, v = x[2], x[3], x[4]
+        out = np.empty_like(x)
+        cpsi = np.cos(psi)
+        out[0] = v * np.cos(theta) * cpsi
+        out[1] = v * np.sin(theta) * cpsi
+        out[2] = v * np.sin(psi) / wheelbase
+        out[3] = u[1]
+        out[4] = u[0]
+        prev, prod = theta, None
+        for i in range(robot.n_trailers):
+            th = x[5 + i]
+            diff = prev - th
+            out[5 + i] = v / link * np.sin(diff) * (1.0 if prod is None else prod)
+            prod = np.cos(diff) if prod is None else prod * np.cos(diff)
+            prev = th
+        return out
+
+    k1 = deriv(s)
+    k2 = deriv(s + 0.5 * h * k1)
+    k3 = deriv(s + 0.5 * h * k2)
+    k4 = deriv(s + h * k3)
+    return s + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
 def body_frames(robot: Robot, s, xp=jnp, trig0=None):
     """Reference point and heading of every body.
 
