@@ -102,3 +102,19 @@ def test_registry_and_start_state():
         snake.start_state([1, 2, 3, 4, 5, 6])
     with pytest.raises(mg.RobotError):
         mg.simulate(snake, np.zeros((2, 5)), np.zeros((2, 2)), 0.1)
+
+
+@pytest.mark.parametrize("name", ["car", "snake"])
+def test_rk4_columns_is_rk4_bit_for_bit(name):
+    """The verifier's column-wise RK4 gives `rk4`'s float64 numbers exactly, and both
+    agree with the scalar reference of docs/formats.md."""
+    robot = mg.make_robot(name)
+    rng = np.random.default_rng(3)
+    s = rng.normal(size=(50, robot.dx))
+    u = rng.normal(size=(50, 2))
+    h = rng.uniform(0.001, 0.2, size=50)
+    rows = rk4(robot.to_numpy(), s, u, h, xp=np)
+    cols = models.rk4_columns(robot, np.array(s.T), np.ascontiguousarray(u.T), h)
+    assert np.array_equal(cols.T, rows)
+    ref = np.stack([ref_rk4(name, s[i], u[i], h[i]) for i in range(3)])
+    np.testing.assert_allclose(cols.T[:3], ref, rtol=1e-12, atol=1e-12)
