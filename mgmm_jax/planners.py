@@ -38,6 +38,8 @@ absent when its stage did not run):
                   SequentialRRT's root tour
     time_search   the tree search itself (tours excluded; rescues included)
     time_rescue   the part of time_search spent building rescue lattices
+    time_fallback mgmm: the part of time_search spent building the fallback roadmap, in the
+                  rare run that switched to it (`fallback_at`: the iteration it did)
     time_verify   the exact verification of the result
 
 and counters: iterations, tree_size, extensions, groups (DROMOS, MGMM), rescues (DROMOS,
@@ -102,7 +104,7 @@ class SequentialRRTConfig:
 # took MGMM from 0.83 / 1.08 / 0.96x DROMOS's median wall time to 0.69 / 0.72 / 0.70x on
 # random-4 / storage-16 / curve-9 (maze-9: 0.87 -> 0.64x), lengths 1-4 % shorter. DROMOS
 # with the same rollouts along its roadmap's paths: 0.95-1.05x (its paths are jagged).
-MGMM_SEARCH = SearchConfig(track=4, track_ahead=3, track_retry=10)
+MGMM_SEARCH = SearchConfig(track=4, track_ahead=3, track_retry=10, fallback_after=3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,13 +112,15 @@ class MgmmConfig:
     """MGMM: the motion memory (a `Memory`, a bundle path, or None for the shipped bundle of
     the scene's cell), the retrieved paths per pair (k), the motion map, the guide's
     waypoint lookahead (m) and the grouped search (DROMOS's, with tour rollouts along the
-    retrieved paths: `MGMM_SEARCH`)."""
+    retrieved paths: `MGMM_SEARCH`); `fallback`: the uniform roadmap (DROMOS's) the search
+    switches to after `search.fallback_after` fruitless rescues (None: never)."""
 
     memory: object = None
     k: int = 5
     map: MapConfig = MapConfig()  # noqa: RUF009
     search: SearchConfig = MGMM_SEARCH  # noqa: RUF009
     lookahead: float = 5.0
+    fallback: RoadmapConfig | None = RoadmapConfig()  # noqa: RUF009
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,12 +158,15 @@ def _roadmap_guide(scene, sdf, robot, seed, cfg: RoadmapConfig, lookahead: float
 
 
 def _grouped(scene, sdf, robot, guide, start, seed, deadline, search: SearchConfig, stats,
-             debug) -> PlannerOutput:
+             debug, fallback=None) -> PlannerOutput:
     """The one grouped search of DROMOS and MGMM (they differ only in their guide)."""
-    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, search, deadline=deadline)
+    res = grouped_search(scene, sdf, robot, guide, start, seed, 0.0, search, deadline=deadline,
+                         fallback=fallback)
     stats.update(time_tours=res.tour_seconds, time_search=res.seconds,
                  iterations=res.iterations, groups=res.groups, tree_size=res.tree.size,
                  extensions=res.extensions, rescues=res.rescues, time_rescue=res.rescue_seconds)
+    if res.switched_at >= 0:
+        stats["fallback_at"] = res.switched_at
     debug = {"tree": res.tree, **debug}
     if not res.solved:
         return PlannerOutput(None, res.reason, stats, debug)
@@ -214,8 +221,20 @@ def _mgmm(scene, sdf, robot, start, seed, deadline, config: MgmmConfig) -> Plann
         check_deadline(deadline)
     except DeadlinePassed:
         return PlannerOutput(None, "time_limit", stats)
+    fallback = None
+    if config.fallback is not None:
+        def fallback():
+            # DROMOS's roadmap from its own stream (the map drew from "roadmap"), timed into
+            # time_fallback (part of time_search, as time_rescue is).
+            t = time.perf_counter()
+            rm = build_roadmap(scene, sdf, robot, stream_rng(seed, "fallback"), config.fallback,
+                               deadline)
+            out = RoadmapGuide(rm, config.lookahead, deadline)
+            check_deadline(deadline)
+            stats["time_fallback"] = time.perf_counter() - t
+            return out
     return _grouped(scene, sdf, robot, guide, start, seed, deadline, config.search, stats,
-                    {"roadmap": mmap.roadmap, "motion_map": mmap})
+                    {"roadmap": mmap.roadmap, "motion_map": mmap}, fallback)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -101,7 +101,12 @@ def test_streams_are_independent():
     np.testing.assert_array_equal(stream_rng(7, "search").random(8), draws["search"])
     np.testing.assert_array_equal(np.asarray(device_key(7)), np.asarray(device_key(7)))
     assert not np.array_equal(np.asarray(device_key(7)), np.asarray(device_key(8)))
-    assert set(seed_streams(7)) == {"roadmap", "search", "rrt", "device"}
+    assert set(seed_streams(7)) == {"roadmap", "search", "rrt", "device", "fallback"}
+    # a stream added at the end leaves the others' draws as they were
+    first = np.random.SeedSequence(7).spawn(4)
+    for name, seq in zip(("roadmap", "search", "rrt", "device"), first):
+        np.testing.assert_array_equal(seed_streams(7)[name].generate_state(4),
+                                      seq.generate_state(4))
 
 
 def test_plan_builds_its_roadmap_from_the_roadmap_stream(maze_scene):

@@ -103,3 +103,46 @@ def test_grouped_search_stops_at_its_deadline(example_scenes):
                          robot.start_state(scene.start), 0, 120.0,
                          deadline=time.perf_counter())
     assert not res.solved and res.reason == "time_limit" and res.iterations == 0
+
+
+class CornerGuide(StraightLineGuide):
+    """A guide that misleads: every waypoint is the scene's lower-left corner and every
+    cost the same, so the groups' tours and the rescues' lattice exits tell nothing."""
+
+    def start_costs(self, region):
+        return np.ones(np.shape(region) + (len(self.goals),))
+
+    def goal_distances(self):
+        g = len(self.goals)
+        return np.ones((g, g)) - np.eye(g)
+
+    def waypoint(self, region, goal):
+        return np.broadcast_to(self.lo + 1.0, np.shape(region) + (2,)).copy()
+
+
+def test_a_stalled_search_switches_to_its_fallback_guide(example_scenes):
+    """`SearchConfig.fallback_after`: after that many fruitless rescues the search files its
+    nodes again under the fallback guide (built only then) and solves with it; with no
+    fallback given it never switches."""
+    scene = example_scenes["random-4-000"]
+    robot = mg.make_robot("car")
+    sdf = scene_sdf(scene)
+    cfg = SearchConfig(rescue_after=10, fallback_after=1)
+    built = []
+
+    def fallback():
+        built.append(1)
+        return StraightLineGuide(scene)
+
+    start = robot.start_state(scene.start)
+    res = grouped_search(scene, sdf, robot, CornerGuide(scene), start, 0, 120.0, cfg,
+                         fallback=fallback)
+    assert res.solved, res.reason
+    assert built == [1] and res.switched_at >= cfg.rescue_after and res.rescues >= 1
+    assert isinstance(res.table.guide, StraightLineGuide)  # the groups are the fallback's
+    check = verify(scene, _solution(scene, robot, res), robot)
+    assert check.ok, check.reason
+    stuck = grouped_search(scene, sdf, robot, CornerGuide(scene), start, 0, 120.0,
+                           SearchConfig(rescue_after=10, fallback_after=1),
+                           deadline=time.perf_counter() + 1.0)
+    assert stuck.switched_at == -1

@@ -29,7 +29,8 @@ from mgmm_jax.world.sdf import SdfGrid
 # its reason; it never changes what a solvable run returns.
 UNREACHABLE_CHECK_S = 1.0
 
-STREAMS = ("roadmap", "search", "rrt", "device")
+# Appending a name keeps the others' streams (SeedSequence child i is the same for any count).
+STREAMS = ("roadmap", "search", "rrt", "device", "fallback")
 
 
 class DeadlinePassed(Exception):
@@ -49,7 +50,7 @@ def seed_streams(seed: int) -> dict[str, np.random.SeedSequence]:
 
 
 def stream_rng(seed: int, name: str) -> np.random.Generator:
-    """The numpy generator of consumer `name` ("roadmap", "search", "rrt") for `seed`."""
+    """The numpy generator of consumer `name` (one of `STREAMS`) for `seed`."""
     return np.random.default_rng(seed_streams(seed)[name])
 
 

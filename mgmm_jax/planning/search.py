@@ -151,6 +151,13 @@ class SearchConfig:
             They start again from every node that reaches more goals than any before it
             (from the goal it reached) and, after `track_retry` iterations without one
             (0: never), from the new node with the most goals and the cheapest tour left.
+        fallback_after: with a `fallback` guide given to `grouped_search`, the number of
+            rescues started without a node reaching more goals after which the search
+            switches to it, once (0: never): every filed node is filed again under the
+            fallback's regions and tours, the exact tour table is rebuilt from its goal
+            distances, and the stall count starts over. MGMM's fallback is DROMOS's uniform
+            roadmap, for the scenes where the memory's paths lead the tree to a passage the
+            robot cannot take and its map has no vertex on the way round.
     """
 
     batch: int = 64
@@ -176,6 +183,7 @@ class SearchConfig:
     track_ahead: int = 6
     track_spacing: float = 0.5
     track_retry: int = 0
+    fallback_after: int = 0
 
 
 @dataclasses.dataclass
@@ -193,6 +201,7 @@ class SearchResult:
     rescue_seconds: float = 0.0  # time spent building their lattices (part of `seconds`)
     tour_seconds: float = 0.0  # building the tour table (not part of `seconds`)
     rescue_starts: list = dataclasses.field(default_factory=list)  # iterations they began at
+    switched_at: int = -1  # the iteration it switched to the fallback guide (-1: never)
 
 
 def _in_disc(rng: np.random.Generator, radius: float, n: int) -> np.ndarray:
@@ -343,6 +352,9 @@ class _State:
     track_it: int = 0  # the iteration of the last ones
     track_chunks: int = 0  # their kernel calls
     last_gain_it: int = 0  # the iteration that set best_goals (or ended a rescue)
+    rescues_at_gain: int = 0  # s.rescues when best_goals last grew
+    fallback: object = None  # a callable returning the guide to switch to (None: none)
+    switched_at: int = -1  # the iteration the search switched to it (-1: never)
 
     @property
     def tree(self) -> MotionTree:
@@ -358,7 +370,7 @@ def _result(s: _State, node: int = -1, reason: str = "") -> SearchResult:
                         seconds=time.perf_counter() - s.t0 - s.tour_seconds,
                         extensions=s.extensions, table=s.groups, rescues=s.rescues,
                         rescue_seconds=s.rescue_seconds, tour_seconds=s.tour_seconds,
-                        rescue_starts=list(s.rescue_starts))
+                        rescue_starts=list(s.rescue_starts), switched_at=s.switched_at)
 
 
 def _select(s: _State):
@@ -425,6 +437,7 @@ def _maybe_rescue(s: _State, ids: np.ndarray) -> None:
     gained = int(np.bitwise_count(s.tree.reached[new_ids]).max(initial=0))
     if gained > s.best_goals:
         s.best_goals, s.last_gain_it, s.rescue = gained, s.it, None
+        s.rescues_at_gain = s.rescues
         log.info("iteration %d: a node reached %d of %d goals (tree: %d nodes)", s.it, gained,
                  s.scene.n_goals, s.tree.size)
     elif s.it - s.last_gain_it >= s.cfg.rescue_after:
@@ -490,6 +503,27 @@ def _start_rescue(s: _State) -> _Rescue | None:
     res = _Rescue(lattice, unreached, full, cfg)
     res.add(tree, np.flatnonzero((full & ~tree.reached[: tree.size]) == unreached))
     return res
+
+
+def _maybe_switch(s: _State) -> None:
+    """Switch to the fallback guide (`SearchConfig.fallback_after`) once the stall calls for
+    it: the nodes the groups hold are filed again under the new guide's regions and tours.
+    Raises DeadlinePassed when building the fallback ran past the deadline."""
+    if (s.fallback is None or s.switched_at >= 0 or s.cfg.fallback_after <= 0
+            or s.rescues - s.rescues_at_gain < s.cfg.fallback_after):
+        return
+    t = time.perf_counter()
+    guide = s.fallback()
+    t_tours = time.perf_counter()
+    tours = make_tour_solver(guide.goal_distances())
+    s.tour_seconds += time.perf_counter() - t_tours
+    filed = np.concatenate([np.asarray(n, np.int64) for n in s.groups.nodes])
+    s.guide, s.groups = guide, _Groups(s.scene.n_goals, guide, tours)
+    s.groups.file(s.tree, np.sort(filed))
+    s.rescue, s.last_gain_it, s.rescues_at_gain, s.switched_at = None, s.it, s.rescues, s.it
+    log.info("iteration %d: %d rescues without a new goal: switched to the fallback guide "
+             "(%d groups, %.2f s)", s.it, s.cfg.fallback_after, len(s.groups),
+             time.perf_counter() - t)
 
 
 def _update(s: _State, ids: np.ndarray, masks: np.ndarray, steps: np.ndarray) -> int:
@@ -597,7 +631,7 @@ def _record(s: _State, ids: np.ndarray) -> int:
 
 def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start_state,
                    seed: int, time_limit: float, cfg: SearchConfig = SearchConfig(),
-                   deadline: float | None = None) -> SearchResult:
+                   deadline: float | None = None, fallback=None) -> SearchResult:
     """Run the grouped search until a node reaches every goal or time runs out.
 
     Args:
@@ -608,6 +642,8 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
             (`planning/extend.py`), so the roadmap's draws never repeat in it.
         time_limit: seconds from the call, unless `deadline` is given.
         deadline: an absolute `time.perf_counter()` time to stop at (overrides time_limit).
+        fallback: a callable returning a second `Guide` (built only when needed; it may raise
+            DeadlinePassed), switched to after `cfg.fallback_after` fruitless rescues.
 
     Returns:
         SearchResult. The clock only decides when the search stops (and, after
@@ -625,7 +661,8 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
     s = _State(scene, sdf, robot, guide, cfg, setup, _Groups(scene.n_goals, guide, tours), t0,
                deadline, tour_seconds=time.perf_counter() - t0,
                rescue_on=robot.n_trailers == 0 and cfg.rescue_share > 0.0,
-               best_goals=int(np.bitwise_count(np.int64(tree.reached[0]))))
+               best_goals=int(np.bitwise_count(np.int64(tree.reached[0]))),
+               fallback=fallback)
     if int(tree.reached[0]) == full:
         return _result(s, node=0)
     s.groups.file(tree, np.array([0]))
@@ -645,6 +682,10 @@ def grouped_search(scene: Scene, sdf: SdfGrid, robot: Robot, guide: Guide, start
         ids, masks, steps = _extend(s, *_select(s))
         if s.rescue_on:
             _maybe_rescue(s, ids)
+            try:
+                _maybe_switch(s)
+            except DeadlinePassed:
+                break
         node = _update(s, ids, masks, steps)
         if node >= 0:
             return _result(s, node=node)
