@@ -120,7 +120,7 @@ class MgmmConfig:
     map: MapConfig = MapConfig()  # noqa: RUF009
     search: SearchConfig = MGMM_SEARCH  # noqa: RUF009
     lookahead: float = 5.0
-    fallback: RoadmapConfig | None = RoadmapConfig()  # noqa: RUF009
+    fallback: RoadmapConfig | None = RoadmapConfig()  # noqa: RUF009 (frozen)
 
 
 @dataclasses.dataclass(frozen=True)

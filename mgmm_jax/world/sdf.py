@@ -139,7 +139,8 @@ def _tile_pairs(segs: np.ndarray, origin, cell: float, n_tiles_xy):
     np.minimum.at(nearest, tile, e)
     keep = e <= nearest[tile] + 2 * hd + 1e-6
     near = near[keep]
-    return tile[keep], np.stack([ox[near], oy[near]], axis=1), np.stack([dx[near], dy[near]], axis=1)
+    offset = np.stack([ox[near], oy[near]], axis=1)
+    return tile[keep], offset, np.stack([dx[near], dy[near]], axis=1)
 
 
 PAIR_CHUNK = 8192  # (tile, segment) pairs per kernel call: one compiled shape for every scene
