@@ -20,7 +20,9 @@ It stops when a node has reached every goal, or at the time limit.
 
 A search that stalls (`SearchConfig.rescue_after` iterations without reaching more goals)
 starts the narrow-passage rescue: a heading-aware lattice (planning/lattice.py) over a
-window at the stuck front, which from then on steers part of every batch (`_Rescue`).
+window at the stuck front, which from then on steers part of every batch (`_Rescue`). A
+search given a `fallback` guide switches to it, once, after `SearchConfig.fallback_after`
+rescues that brought no new goal (`_maybe_switch`; MGMM's is DROMOS's uniform roadmap).
 """
 
 from __future__ import annotations
