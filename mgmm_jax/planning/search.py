@@ -157,9 +157,10 @@ class SearchConfig:
             rescues started without a node reaching more goals after which the search
             switches to it, once (0: never): every filed node is filed again under the
             fallback's regions and tours, the exact tour table is rebuilt from its goal
-            distances, and the stall count starts over. MGMM's fallback is DROMOS's uniform
-            roadmap, for the scenes where the memory's paths lead the tree to a passage the
-            robot cannot take and its map has no vertex on the way round.
+            distances, and the stall count starts over. Only robots the rescue covers (no
+            trailers) can stall this way. MGMM's fallback is DROMOS's uniform roadmap, for
+            the scenes where the memory's paths lead the tree to a passage the robot cannot
+            take and its map has no vertex on the way round.
     """
 
     batch: int = 64
