@@ -143,11 +143,11 @@ class PlannerOutput:
 
 
 def _roadmap_guide(scene, sdf, robot, seed, cfg: RoadmapConfig, lookahead: float, deadline,
-                   stats):
-    """The seeded roadmap and its guide (waypoints, goal distances), timed into `stats`.
-    Raises DeadlinePassed."""
+                   stats, stream: str = "roadmap"):
+    """The roadmap seeded from `stream` and its guide (waypoints, goal distances), timed
+    into `stats`. Raises DeadlinePassed."""
     t = time.perf_counter()
-    rm = build_roadmap(scene, sdf, robot, stream_rng(seed, "roadmap"), cfg, deadline)
+    rm = build_roadmap(scene, sdf, robot, stream_rng(seed, stream), cfg, deadline)
     stats["time_roadmap"] = time.perf_counter() - t
     stats["roadmap_edges"] = len(rm.edges)
     t = time.perf_counter()
@@ -227,10 +227,8 @@ def _mgmm(scene, sdf, robot, start, seed, deadline, config: MgmmConfig) -> Plann
             # DROMOS's roadmap from its own stream (the map drew from "roadmap"), timed into
             # time_fallback (part of time_search, as time_rescue is).
             t = time.perf_counter()
-            rm = build_roadmap(scene, sdf, robot, stream_rng(seed, "fallback"), config.fallback,
-                               deadline)
-            out = RoadmapGuide(rm, config.lookahead, deadline)
-            check_deadline(deadline)
+            _, out = _roadmap_guide(scene, sdf, robot, seed, config.fallback, config.lookahead,
+                                    deadline, {}, stream="fallback")
             stats["time_fallback"] = time.perf_counter() - t
             return out
     return _grouped(scene, sdf, robot, guide, start, seed, deadline, config.search, stats,

@@ -33,10 +33,7 @@ STAT_COLUMNS = ("time_sdf", "time_roadmap", "time_guide", "time_tours", "time_se
 COLUMNS = (
     *CONTRACT_COLUMNS,
     # free columns (docs/formats.md): readers look them up by name
-    "warm", "time_limit", "time_load", "time_sdf", "time_roadmap", "time_guide", "time_tours",
-    "time_search", "time_verify", "time_memory", "time_map", "compile_s", "iterations",
-    "tree_size", "groups", "extensions", "rescues", "time_rescue", "fallback_at",
-    "time_fallback", "worker", "error",
+    "warm", "time_limit", "time_load", *STAT_COLUMNS, "worker", "error",
     "instance_seed", "published_solved", "published_length", "published_time",
 )
 # `reason` of a row that is an error, not a timing: the scene did not load, the planner
