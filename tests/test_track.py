@@ -48,7 +48,7 @@ def empty(example_scenes):
     return dataclasses.replace(s, name="empty-4", obstacles=())
 
 
-def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None):
+def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None, turn=None):
     robot = mg.make_robot("car")
     state = robot.start_state(scene.start).astype(np.float32) if start is None else start
     pad = np.repeat(path[-1:], N, axis=0).astype(np.float32)
@@ -61,7 +61,7 @@ def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None):
     out = track_batch(scene_sdf(scene), robot.to_device(), np.repeat(state[None], b, 0), pad,
                       np.int32(len(path)), gates, bits, zeros, zeros, zeros, np.int32(full),
                       device_key(0), np.uint32(0), pad_goals(scene.goals), SteerConfig(),
-                      steps, ahead)
+                      steps, ahead, turn)
     names = ("states", "controls", "dt", "steps", "hits", "idx", "gate", "reached")
     return robot, dict(zip(names, jax.device_get(out)))
 
@@ -97,6 +97,23 @@ def test_a_rollout_stops_before_a_wall_with_a_valid_prefix(empty):
         assert 0 < k < 512
         assert np.all(certified_valid(sdf, robot, out["states"][b, : k + 1]))
         assert out["states"][b, k, 1] > 25.0  # it stopped on the start's side of the wall
+
+
+def test_rollouts_turn_round_to_a_path_behind_them_the_way_they_are_told(empty):
+    """The start faces +x and the path runs to -x: a rollout told +1 turns left (its
+    heading grows), one told -1 turns right, and both come round to the path; the ones
+    told 0 go the one way the PID picks, the same for all of them."""
+    start = np.asarray(empty.start[:2], np.float64)
+    path, ends = resample_legs([np.stack([start, start - [15.0, 0.0]])], 0.5)
+    robot, out = _rollouts(empty, path, [], ends, steps=250,
+                           turn=np.array([1.0, -1.0, 0.0, 0.0], np.float32))
+    theta = out["states"][:, 1:, 2]
+    k = 25  # after 2.5 s: turning (slowly: nearly on the spot), not yet round
+    assert theta[0, k] > 0.3 and theta[1, k] < -0.3
+    assert np.sign(theta[2, k]) == np.sign(theta[3, k]) != 0
+    for b in range(4):  # all came round to heading -x and drove down the path
+        assert abs(np.cos(theta[b, -1]) + 1.0) < 0.1, theta[b, -1]
+        assert out["states"][b, -1, 0] < start[0] - 10.0
 
 
 def test_search_solved_by_its_first_rollouts(empty):

@@ -331,7 +331,17 @@ def _sample_around(sdf: SdfGrid, robot: Robot, paths: list, rng: np.random.Gener
     s[..., 1] = pts[:, None, 1] + r * np.sin(a)
     s[..., 2] = hd[:, None]
     s[..., 5:] = s[..., 2:3]
-    ok = certified_valid(sdf, robot, s.reshape(-1, robot.dx)).reshape(n, t)
+    # The first `keep + 1` tries of every point are checked first, the others only where
+    # fewer than `keep` of those passed: the same samples are kept (the first `keep` valid
+    # tries of each point, in draw order) for about half the checks.
+    first = min(cfg.keep + 1, t)
+    ok = np.zeros((n, t), bool)
+    ok[:, :first] = certified_valid(sdf, robot, s[:, :first].reshape(-1, robot.dx)).reshape(
+        n, first)
+    more = np.flatnonzero(ok[:, :first].sum(axis=1) < cfg.keep)
+    if len(more) and first < t:
+        ok[more, first:] = certified_valid(
+            sdf, robot, s[more, first:].reshape(-1, robot.dx)).reshape(len(more), t - first)
     ok = ok & (np.cumsum(ok, axis=1) <= cfg.keep)
     return s[ok][:, :2], n * t
 

@@ -186,6 +186,7 @@ class SearchConfig:
     track_ahead: int = 6
     track_spacing: float = 0.5
     track_retry: int = 0
+    track_turns: tuple = (0.0,)
     fallback_after: int = 0
 
 
@@ -582,11 +583,12 @@ def _track(s: _State, node: int = 0) -> int:
     parents = np.full(b, node, np.int64)
     idx, gate = np.zeros(b, np.int32), np.zeros(b, np.int32)
     reached = np.full(b, int(tree.reached[node]), np.int32)
+    turn = np.resize(np.asarray(cfg.track_turns, np.float32), b)
     for _ in range(cfg.track_chunks):
         out = track_batch(s.sdf, su.robot, tree.states[parents], pad, np.int32(n_path), gates,
                           bits, idx, gate, reached, np.int32(su.full), su.key,
                           np.uint32(_TRACK_INDEX + s.track_chunks), su.goals, cfg.steer,
-                          cfg.track_steps, cfg.track_ahead)
+                          cfg.track_steps, cfg.track_ahead, turn)
         s.track_chunks += 1
         states, controls, dts, steps, hits, idx, gate, reached = jax.device_get(out)
         ids, masks, steps = append_chains(tree, parents, states, controls, dts, steps, hits)

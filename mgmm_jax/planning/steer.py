@@ -63,15 +63,20 @@ class SteerConfig:
     reverse: float = 0.0
 
 
+TURN_BEHIND = 2.0  # rad: a target this far off the heading is "behind" (see `_control`)
+
+
 def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, clear,
-             slow_at=None):
+             slow_at=None, turn=None):
     """PID on steering angle and on speed. Returns (u f[2], integ f[2], err f[2], dist).
 
     `trig` is (cos, sin) of the heading, computed once per step by the caller; `clear` is
     the state's certified clearance from the last validity check (no extra lookup); `jit`
     is the extension's (bias, vcap, sign), sign -1 driving backward. The speed falls within
     `cfg.slow_radius` of the target, or of `slow_at` (f[2]) when given (a path tracker's
-    next stop, its target being only a little ahead).
+    next stop, its target being only a little ahead). `turn` (f[]: +1 left, -1 right, 0
+    either) fixes which way the robot turns toward a target more than `TURN_BEHIND` rad
+    off its heading (a path tracker's rollouts try both ways round).
     """
     bias, vcap, sgn = jit
     d = target - s[:2]
@@ -80,6 +85,9 @@ def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, 
     # One atan2 for the heading error: cross and dot of heading and direction to target.
     dot = c * d[0] + sn * d[1]
     alpha = jnp.arctan2(c * d[1] - sn * d[0], dot)
+    if turn is not None:
+        alpha = jnp.where((turn != 0) & (jnp.abs(alpha) > TURN_BEHIND), turn * jnp.abs(alpha),
+                          alpha)
     # In reverse a positive steering angle turns the rear the other way: flip the sign.
     psi_des = jnp.clip(sgn * (alpha + bias), -robot.psi_max, robot.psi_max)
     turn = jnp.maximum(dot / jnp.maximum(dist, 1e-6), 0.15)  # cos(alpha), no trig
@@ -139,56 +147,9 @@ def jitter(cfg: SteerConfig, key, sign=None):
     return bias, vcap, sgn
 
 
-def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, state, target, key,
-              sign=None, goals=None):
-    """One extension (pure; vmapped by `steer_batch`).
-
-    Args:
-        state: f32[dx] start state (assumed valid).
-        target: f32[2] target point.
-        key: PRNG key for this extension's jitter.
-        sign: optional f32[]: +1 drive forward, -1 backward, 0 draw (`cfg.reverse`).
-        goals: optional f32[G,4] goal squares (cx, cy, hx, hy), G <= 31.
-
-    Returns:
-        states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], reached bool[], and
-        hits i32[K]: the bitmask of the goals containing each accepted step's position
-        (computed here so the host loop need not; 0 without goals or after the stop).
-    """
+def _steer_start(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, state, target, key, sign=None):
+    """An extension's first carry and its jitter (see `steer_one`)."""
     jit = jitter(cfg, key, sign)
-    dt = jnp.float32(cfg.dt)
-
-    def body(carry, _):
-        s, trig, centers, clear, integ, prev, alive, steps, reached = carry
-        u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, jit, clear)
-        s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
-        trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
-        c_new = circle_centers(robot, s_new, trig0=trig_new)
-        clear_new = _step_clearance(sdf, robot, c_new, centers)
-        ok = (clear_new > 0.0) & alive
-        d_new = s_new[:2] - target
-        arrived = ok & (jnp.sum(d_new * d_new) <= cfg.arrive * cfg.arrive)
-        s = jnp.where(ok, s_new, s)
-        centers = jnp.where(ok, c_new, centers)
-        hit = jnp.int32(0)
-        if goals is not None:
-            # Squares shrunk by 1e-4 m: a float32 hit here is a hit in the float64 referee.
-            inside = jnp.all(jnp.abs(s_new[:2] - goals[:, :2]) <= goals[:, 2:] - 1e-4, axis=-1)
-            hit = jnp.where(ok, jnp.sum(inside.astype(jnp.int32) << jnp.arange(goals.shape[0])), 0)
-        out = (s, jnp.where(ok, u, 0.0), jnp.where(ok, dt, 0.0), hit)
-        carry = (
-            s,
-            (jnp.where(ok, trig_new[0], trig[0]), jnp.where(ok, trig_new[1], trig[1])),
-            centers,
-            jnp.where(ok, clear_new, clear),
-            jnp.where(ok, integ_n, integ),
-            jnp.where(ok, err, prev),
-            ok & ~arrived,
-            steps + ok.astype(jnp.int32),
-            reached | arrived,
-        )
-        return carry, out
-
     # The derivative term starts from the current error, so the first step has no kick.
     trig0 = (jnp.cos(state[2]), jnp.sin(state[2]))
     zero = jnp.zeros(2, state.dtype)
@@ -207,9 +168,80 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
         jnp.int32(0),
         at_target,
     )
-    carry, (states, controls, dts, hits) = jax.lax.scan(body, init, None, length=max_steps)
+    return init, jit
+
+
+def _steer_step(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, goals, target, jit, carry):
+    """One control step of an extension (see `steer_one`): (carry, (state, u, dt, hit))."""
+    dt = jnp.float32(cfg.dt)
+    s, trig, centers, clear, integ, prev, alive, steps, reached = carry
+    u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, jit, clear)
+    s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
+    trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
+    c_new = circle_centers(robot, s_new, trig0=trig_new)
+    clear_new = _step_clearance(sdf, robot, c_new, centers)
+    ok = (clear_new > 0.0) & alive
+    d_new = s_new[:2] - target
+    arrived = ok & (jnp.sum(d_new * d_new) <= cfg.arrive * cfg.arrive)
+    s = jnp.where(ok, s_new, s)
+    centers = jnp.where(ok, c_new, centers)
+    hit = jnp.int32(0)
+    if goals is not None:
+        # Squares shrunk by 1e-4 m: a float32 hit here is a hit in the float64 referee.
+        inside = jnp.all(jnp.abs(s_new[:2] - goals[:, :2]) <= goals[:, 2:] - 1e-4, axis=-1)
+        hit = jnp.where(ok, jnp.sum(inside.astype(jnp.int32) << jnp.arange(goals.shape[0])), 0)
+    out = (s, jnp.where(ok, u, 0.0), jnp.where(ok, dt, 0.0), hit)
+    carry = (
+        s,
+        (jnp.where(ok, trig_new[0], trig[0]), jnp.where(ok, trig_new[1], trig[1])),
+        centers,
+        jnp.where(ok, clear_new, clear),
+        jnp.where(ok, integ_n, integ),
+        jnp.where(ok, err, prev),
+        ok & ~arrived,
+        steps + ok.astype(jnp.int32),
+        reached | arrived,
+    )
+    return carry, out
+
+
+def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, state, target, key,
+              sign=None, goals=None):
+    """One extension (pure; `steer_batch` runs the same steps batched).
+
+    Args:
+        state: f32[dx] start state (assumed valid).
+        target: f32[2] target point.
+        key: PRNG key for this extension's jitter.
+        sign: optional f32[]: +1 drive forward, -1 backward, 0 draw (`cfg.reverse`).
+        goals: optional f32[G,4] goal squares (cx, cy, hx, hy), G <= 31.
+
+    Returns:
+        states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], reached bool[], and
+        hits i32[K]: the bitmask of the goals containing each accepted step's position
+        (computed here so the host loop need not; 0 without goals or after the stop).
+    """
+    init, jit = _steer_start(sdf, robot, cfg, state, target, key, sign)
+    step = functools.partial(_steer_step, sdf, robot, cfg, goals, target, jit)
+    carry, (states, controls, dts, hits) = jax.lax.scan(lambda c, _: step(c), init, None,
+                                                        length=max_steps)
     states = jnp.concatenate([state[None], states], axis=0)
     return states, controls, dts, carry[7], carry[8], hits
+
+
+def _steer_many(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, states, targets,
+                keys, signs, goals=None):
+    """`steer_one` over a batch, as one scan of batched steps: vmapping the scan instead
+    traced its body over and over (jax batches a scan's carry to a fixpoint), which made
+    the first call in a process 2-3x dearer (tracing `steer_iteration`: 0.30 -> 0.1 s)."""
+    init, jit = jax.vmap(functools.partial(_steer_start, sdf, robot, cfg))(states, targets,
+                                                                           keys, signs)
+    step = jax.vmap(functools.partial(_steer_step, sdf, robot, cfg, goals))
+    carry, (path, controls, dts, hits) = jax.lax.scan(lambda c, _: step(targets, jit, c), init,
+                                                      None, length=max_steps)
+    path = jnp.concatenate([states[None], path], axis=0)
+    swap = lambda x: jnp.swapaxes(x, 0, 1)  # [K, B, ...] -> [B, K, ...]
+    return swap(path), swap(controls), swap(dts), carry[7], carry[8], swap(hits)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))
@@ -219,7 +251,7 @@ def steer_batch(sdf: SdfGrid, robot: Robot, states, targets, keys, cfg: SteerCon
     signs f32[B] (+1 / -1 fixes an extension's direction, 0 draws it) (jitted)."""
     if signs is None:
         signs = jnp.zeros(states.shape[0], jnp.float32)
-    fn = jax.vmap(functools.partial(steer_one, sdf, robot, cfg, max_steps, goals=goals))
+    fn = functools.partial(_steer_many, sdf, robot, cfg, max_steps, goals=goals)
     b = states.shape[0]
     if b <= CHUNK or b % CHUNK:
         return fn(states, targets, keys, signs)
@@ -248,7 +280,8 @@ TRACK_WINDOW = 8  # path points searched ahead per step for the robot's place on
 
 
 def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahead: int, state,
-              path, n_path, gates, gate_bits, idx0, gate0, reached0, full, key, goals):
+              path, n_path, gates, gate_bits, idx0, gate0, reached0, full, key, goals,
+              turn=None):
     """One path-tracking rollout (pure; vmapped by `track_batch`): the extension's PID
     drives toward a target that moves along a polyline, `ahead` points beyond the robot's
     place on it (its nearest point among the next `TRACK_WINDOW`, never going back), and
@@ -263,6 +296,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
         idx0, gate0: i32[] where on the path and at which gate the rollout resumes;
             reached0 i32[] the goals its start state has reached; full i32[] every goal.
         goals: f32[G,4] goal squares (`pad_goals`).
+        turn: f32[] which way round the robot turns to a target behind it (`_control`).
 
     Returns:
         states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], hits i32[K] (as
@@ -283,7 +317,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
         s, trig, centers, clear, integ, prev, alive, steps, idx, gate, reached = carry
         target, stop = aim(idx, gate)
         u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, jit, clear,
-                                      slow_at=stop)
+                                      slow_at=stop, turn=turn)
         s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
         trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
         c_new = circle_centers(robot, s_new, trig0=trig_new)
@@ -323,7 +357,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
     clear0 = _step_clearance(sdf, robot, c0, c0)
     target0, stop0 = aim(idx0, gate0)
     _, _, err0, _ = _control(robot, cfg, state, trig0, target0, zero, zero, jit, clear0,
-                             slow_at=stop0)
+                             slow_at=stop0, turn=turn)
     init = (state, trig0, c0, clear0, zero, err0, (reached0 & full) != full, jnp.int32(0),
             idx0, gate0, reached0)
     carry, (states, controls, dts, hits) = jax.lax.scan(body, init, None, length=max_steps)
@@ -334,14 +368,17 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
 @functools.partial(jax.jit, static_argnames=("cfg", "max_steps", "ahead"))
 def track_batch(sdf: SdfGrid, robot: Robot, states, path, n_path, gates, gate_bits, idx,
                 gate, reached, full, key, index, goals, cfg: SteerConfig, max_steps: int,
-                ahead: int):
+                ahead: int, turn=None):
     """`track_one` over B rollouts of one path: states f32[B,dx], idx / gate / reached
-    i32[B] (each rollout's resume point); the keys are split from `fold_in(key, index)`
+    i32[B] (each rollout's resume point), turn f32[B] (each rollout's way round to a
+    target behind it; 0 where None); the keys are split from `fold_in(key, index)`
     (jitted)."""
     keys = jax.random.split(jax.random.fold_in(key, index), states.shape[0])
+    if turn is None:
+        turn = jnp.zeros(states.shape[0], jnp.float32)
     fn = functools.partial(track_one, sdf, robot, cfg, max_steps, ahead)
-    return jax.vmap(fn, in_axes=(0, None, None, None, None, 0, 0, 0, None, 0, None))(
-        states, path, n_path, gates, gate_bits, idx, gate, reached, full, keys, goals)
+    return jax.vmap(fn, in_axes=(0, None, None, None, None, 0, 0, 0, None, 0, None, 0))(
+        states, path, n_path, gates, gate_bits, idx, gate, reached, full, keys, goals, turn)
 
 
 def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps: int = 40,
