@@ -105,7 +105,7 @@ def test_rollouts_turn_round_to_a_path_behind_them_the_way_they_are_told(empty):
     told 0 go the one way the PID picks, the same for all of them."""
     start = np.asarray(empty.start[:2], np.float64)
     path, ends = resample_legs([np.stack([start, start - [15.0, 0.0]])], 0.5)
-    robot, out = _rollouts(empty, path, [], ends, steps=250,
+    _, out = _rollouts(empty, path, [], ends, steps=250,
                            turn=np.array([1.0, -1.0, 0.0, 0.0], np.float32))
     theta = out["states"][:, 1:, 2]
     k = 25  # after 2.5 s: turning (slowly: nearly on the spot), not yet round
