@@ -48,7 +48,7 @@ def empty(example_scenes):
     return dataclasses.replace(s, name="empty-4", obstacles=())
 
 
-def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None, turn=None):
+def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None, side=None):
     robot = mg.make_robot("car")
     state = robot.start_state(scene.start).astype(np.float32) if start is None else start
     pad = np.repeat(path[-1:], N, axis=0).astype(np.float32)
@@ -61,7 +61,7 @@ def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None, tur
     out = track_batch(scene_sdf(scene), robot.to_device(), np.repeat(state[None], b, 0), pad,
                       np.int32(len(path)), gates, bits, zeros, zeros, zeros, np.int32(full),
                       device_key(0), np.uint32(0), pad_goals(scene.goals), SteerConfig(),
-                      steps, ahead, turn)
+                      steps, ahead, side)
     names = ("states", "controls", "dt", "steps", "hits", "idx", "gate", "reached")
     return robot, dict(zip(names, jax.device_get(out)))
 
@@ -106,7 +106,7 @@ def test_rollouts_turn_round_to_a_path_behind_them_the_way_they_are_told(empty):
     start = np.asarray(empty.start[:2], np.float64)
     path, ends = resample_legs([np.stack([start, start - [15.0, 0.0]])], 0.5)
     _, out = _rollouts(empty, path, [], ends, steps=250,
-                           turn=np.array([1.0, -1.0, 0.0, 0.0], np.float32))
+                         side=np.array([1.0, -1.0, 0.0, 0.0], np.float32))
     theta = out["states"][:, 1:, 2]
     k = 25  # after 2.5 s: turning (slowly: nearly on the spot), not yet round
     assert theta[0, k] > 0.3 and theta[1, k] < -0.3

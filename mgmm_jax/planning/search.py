@@ -153,6 +153,11 @@ class SearchConfig:
             They start again from every node that reaches more goals than any before it
             (from the goal it reached) and, after `track_retry` iterations without one
             (0: never), from the new node with the most goals and the cheapest tour left.
+            track_turns: which way round each rollout turns to a path point behind it
+            (more than `steer.TURN_BEHIND` rad off its heading): +1 left, -1 right, 0 the
+            way its PID picks; repeated over the `track` rollouts. Identical rollouts all
+            take the same side: where that side is the wall (a car starting in a corridor
+            facing away from its first leg), all of them stop.
         fallback_after: with a `fallback` guide given to `grouped_search`, the number of
             rescues started without a node reaching more goals after which the search
             switches to it, once (0: never): every filed node is filed again under the
@@ -583,12 +588,12 @@ def _track(s: _State, node: int = 0) -> int:
     parents = np.full(b, node, np.int64)
     idx, gate = np.zeros(b, np.int32), np.zeros(b, np.int32)
     reached = np.full(b, int(tree.reached[node]), np.int32)
-    turn = np.resize(np.asarray(cfg.track_turns, np.float32), b)
+    side = np.resize(np.asarray(cfg.track_turns, np.float32), b)
     for _ in range(cfg.track_chunks):
         out = track_batch(s.sdf, su.robot, tree.states[parents], pad, np.int32(n_path), gates,
                           bits, idx, gate, reached, np.int32(su.full), su.key,
                           np.uint32(_TRACK_INDEX + s.track_chunks), su.goals, cfg.steer,
-                          cfg.track_steps, cfg.track_ahead, turn)
+                          cfg.track_steps, cfg.track_ahead, side)
         s.track_chunks += 1
         states, controls, dts, steps, hits, idx, gate, reached = jax.device_get(out)
         ids, masks, steps = append_chains(tree, parents, states, controls, dts, steps, hits)

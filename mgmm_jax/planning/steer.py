@@ -67,14 +67,14 @@ TURN_BEHIND = 2.0  # rad: a target this far off the heading is "behind" (see `_c
 
 
 def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, clear,
-             slow_at=None, turn=None):
+             slow_at=None, side=None):
     """PID on steering angle and on speed. Returns (u f[2], integ f[2], err f[2], dist).
 
     `trig` is (cos, sin) of the heading, computed once per step by the caller; `clear` is
     the state's certified clearance from the last validity check (no extra lookup); `jit`
     is the extension's (bias, vcap, sign), sign -1 driving backward. The speed falls within
     `cfg.slow_radius` of the target, or of `slow_at` (f[2]) when given (a path tracker's
-    next stop, its target being only a little ahead). `turn` (f[]: +1 left, -1 right, 0
+    next stop, its target being only a little ahead). `side` (f[]: +1 left, -1 right, 0
     either) fixes which way the robot turns toward a target more than `TURN_BEHIND` rad
     off its heading (a path tracker's rollouts try both ways round).
     """
@@ -85,8 +85,8 @@ def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, 
     # One atan2 for the heading error: cross and dot of heading and direction to target.
     dot = c * d[0] + sn * d[1]
     alpha = jnp.arctan2(c * d[1] - sn * d[0], dot)
-    if turn is not None:
-        alpha = jnp.where((turn != 0) & (jnp.abs(alpha) > TURN_BEHIND), turn * jnp.abs(alpha),
+    if side is not None:
+        alpha = jnp.where((side != 0) & (jnp.abs(alpha) > TURN_BEHIND), side * jnp.abs(alpha),
                           alpha)
     # In reverse a positive steering angle turns the rear the other way: flip the sign.
     psi_des = jnp.clip(sgn * (alpha + bias), -robot.psi_max, robot.psi_max)
@@ -231,9 +231,10 @@ def steer_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, stat
 
 def _steer_many(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, states, targets,
                 keys, signs, goals=None):
-    """`steer_one` over a batch, as one scan of batched steps: vmapping the scan instead
-    traced its body over and over (jax batches a scan's carry to a fixpoint), which made
-    the first call in a process 2-3x dearer (tracing `steer_iteration`: 0.30 -> 0.1 s)."""
+    """`steer_one` over a batch, as one scan of batched steps (the same numbers): a vmapped
+    scan has its body batched to a fixpoint over the carry, which made tracing
+    `steer_iteration`, the first call's dearest part in a fresh process, 0.30 s instead
+    of 0.25 s."""
     init, jit = jax.vmap(functools.partial(_steer_start, sdf, robot, cfg))(states, targets,
                                                                            keys, signs)
     step = jax.vmap(functools.partial(_steer_step, sdf, robot, cfg, goals))
@@ -281,7 +282,7 @@ TRACK_WINDOW = 8  # path points searched ahead per step for the robot's place on
 
 def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahead: int, state,
               path, n_path, gates, gate_bits, idx0, gate0, reached0, full, key, goals,
-              turn=None):
+              side=None):
     """One path-tracking rollout (pure; vmapped by `track_batch`): the extension's PID
     drives toward a target that moves along a polyline, `ahead` points beyond the robot's
     place on it (its nearest point among the next `TRACK_WINDOW`, never going back), and
@@ -296,7 +297,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
         idx0, gate0: i32[] where on the path and at which gate the rollout resumes;
             reached0 i32[] the goals its start state has reached; full i32[] every goal.
         goals: f32[G,4] goal squares (`pad_goals`).
-        turn: f32[] which way round the robot turns to a target behind it (`_control`).
+        side: f32[] which way round the robot turns to a target behind it (`_control`).
 
     Returns:
         states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], hits i32[K] (as
@@ -317,7 +318,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
         s, trig, centers, clear, integ, prev, alive, steps, idx, gate, reached = carry
         target, stop = aim(idx, gate)
         u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, jit, clear,
-                                      slow_at=stop, turn=turn)
+                                      slow_at=stop, side=side)
         s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
         trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
         c_new = circle_centers(robot, s_new, trig0=trig_new)
@@ -357,7 +358,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
     clear0 = _step_clearance(sdf, robot, c0, c0)
     target0, stop0 = aim(idx0, gate0)
     _, _, err0, _ = _control(robot, cfg, state, trig0, target0, zero, zero, jit, clear0,
-                             slow_at=stop0, turn=turn)
+                             slow_at=stop0, side=side)
     init = (state, trig0, c0, clear0, zero, err0, (reached0 & full) != full, jnp.int32(0),
             idx0, gate0, reached0)
     carry, (states, controls, dts, hits) = jax.lax.scan(body, init, None, length=max_steps)
@@ -368,17 +369,17 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
 @functools.partial(jax.jit, static_argnames=("cfg", "max_steps", "ahead"))
 def track_batch(sdf: SdfGrid, robot: Robot, states, path, n_path, gates, gate_bits, idx,
                 gate, reached, full, key, index, goals, cfg: SteerConfig, max_steps: int,
-                ahead: int, turn=None):
+                ahead: int, side=None):
     """`track_one` over B rollouts of one path: states f32[B,dx], idx / gate / reached
-    i32[B] (each rollout's resume point), turn f32[B] (each rollout's way round to a
+    i32[B] (each rollout's resume point), side f32[B] (each rollout's way round to a
     target behind it; 0 where None); the keys are split from `fold_in(key, index)`
     (jitted)."""
     keys = jax.random.split(jax.random.fold_in(key, index), states.shape[0])
-    if turn is None:
-        turn = jnp.zeros(states.shape[0], jnp.float32)
+    if side is None:
+        side = jnp.zeros(states.shape[0], jnp.float32)
     fn = functools.partial(track_one, sdf, robot, cfg, max_steps, ahead)
     return jax.vmap(fn, in_axes=(0, None, None, None, None, 0, 0, 0, None, 0, None, 0))(
-        states, path, n_path, gates, gate_bits, idx, gate, reached, full, keys, goals, turn)
+        states, path, n_path, gates, gate_bits, idx, gate, reached, full, keys, goals, side)
 
 
 def steer(scene: Scene, robot: Robot, states, targets, seed: int = 0, max_steps: int = 40,
