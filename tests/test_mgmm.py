@@ -391,7 +391,7 @@ def test_map_samples_are_the_first_valid_tries_in_draw_order():
     """`_sample_around` checks the first keep + 1 tries of every point and the others only
     where too few of those passed: it keeps what checking every try would have kept (the
     first `keep` valid ones of each point, in draw order)."""
-    from mgmm_jax.memory.guide import _sample_around
+    from mgmm_jax.memory.guide import _sample_around, _tries
 
     scene = mg.load_scene(RANDOM4)
     robot, sdf = mg.make_robot("car"), scene_sdf(scene)
@@ -399,18 +399,8 @@ def test_map_samples_are_the_first_valid_tries_in_draw_order():
     paths = [np.array([[5.0, 5.0], [45.0, 45.0]]), np.array([[5.0, 45.0], [45.0, 8.0]])]
     kept, tried = _sample_around(sdf, robot, paths, np.random.default_rng(3), cfg)
     # the reference: the same draws, every try checked in one call
-    rng = np.random.default_rng(3)
-    from mgmm_jax.memory.guide import _resample_many
-
-    pts, hd = _resample_many(paths, cfg.spacing * cfg.every)
-    n, t = len(pts), cfg.tries
-    r = cfg.radius * np.sqrt(rng.uniform(0.0, 1.0, (n, t)))
-    a = rng.uniform(-np.pi, np.pi, (n, t))
-    s = np.zeros((n, t, robot.dx))
-    s[..., 0] = pts[:, None, 0] + r * np.cos(a)
-    s[..., 1] = pts[:, None, 1] + r * np.sin(a)
-    s[..., 2] = hd[:, None]
-    s[..., 5:] = s[..., 2:3]
+    s = _tries(robot, paths, np.random.default_rng(3), cfg)
+    n, t = s.shape[:2]
     ok = certified_valid(sdf, robot, s.reshape(-1, robot.dx)).reshape(n, t)
     assert 0 < ok.sum() < ok.size  # the scene's obstacles refuse some tries
     ok = ok & (np.cumsum(ok, axis=1) <= cfg.keep)

@@ -308,17 +308,14 @@ def _needed_pairs(n_points: int) -> np.ndarray:
     return np.stack([i[keep], j[keep]], axis=1)
 
 
-def _sample_around(sdf: SdfGrid, robot: Robot, paths: list, rng: np.random.Generator,
-                   cfg: MapConfig):
-    """(f64[N,2] kept positions, tried count): the map's samples around `paths`, all tries in
-    one validity call."""
+def _tries(robot: Robot, paths: list, rng: np.random.Generator, cfg: MapConfig) -> np.ndarray:
+    """f64[n, tries, dx]: every state the map's sampling tries around `paths`, each point's
+    tries in draw order (positions in a `radius` disc, the heading of the path there)."""
     # Every `every`-th point of each path resampled every `spacing` m, one per square of
     # that side (the paths of a scene's pairs share corridors: at 16 points, 480 paths).
     step = cfg.spacing * cfg.every
     pts, hd = _resample_many(paths, step)
-    if len(pts) == 0:
-        return np.zeros((0, 2)), 0
-    if cfg.dedupe > 0 and len(paths) > cfg.dedupe_paths:
+    if cfg.dedupe > 0 and len(paths) > cfg.dedupe_paths and len(pts):
         key = np.floor(pts / cfg.dedupe).astype(np.int64)
         _, first = np.unique(key[:, 0] * 1_000_003 + key[:, 1], return_index=True)
         first = np.sort(first)
@@ -331,9 +328,20 @@ def _sample_around(sdf: SdfGrid, robot: Robot, paths: list, rng: np.random.Gener
     s[..., 1] = pts[:, None, 1] + r * np.sin(a)
     s[..., 2] = hd[:, None]
     s[..., 5:] = s[..., 2:3]
+    return s
+
+
+def _sample_around(sdf: SdfGrid, robot: Robot, paths: list, rng: np.random.Generator,
+                   cfg: MapConfig):
+    """(f64[N,2] kept positions, tried count): the map's samples around `paths`, the first
+    `keep` valid tries of each point (`_tries`), in two validity calls."""
+    s = _tries(robot, paths, rng, cfg)
+    n, t = s.shape[:2]
+    if n == 0:
+        return np.zeros((0, 2)), 0
     # The first `keep + 1` tries of every point are checked first, the others only where
-    # fewer than `keep` of those passed: the same samples are kept (the first `keep` valid
-    # tries of each point, in draw order) for about half the checks.
+    # fewer than `keep` of those passed: the same samples as checking every try (the first
+    # `keep` valid ones of each point, in draw order) for about half the checks.
     first = min(cfg.keep + 1, t)
     ok = np.zeros((n, t), bool)
     ok[:, :first] = certified_valid(sdf, robot, s[:, :first].reshape(-1, robot.dx)).reshape(
