@@ -147,6 +147,14 @@ def jitter(cfg: SteerConfig, key, sign=None):
     return bias, vcap, sgn
 
 
+def _goal_hits(state, goals, ok):
+    """i32[]: the bitmask of the goal squares (f32[G,4]) that contain a step's position, 0
+    where the step was not taken (`ok` false). The squares are shrunk by 1e-4 m, so a
+    float32 hit here is a hit in the float64 referee."""
+    inside = jnp.all(jnp.abs(state[:2] - goals[:, :2]) <= goals[:, 2:] - 1e-4, axis=-1)
+    return jnp.where(ok, jnp.sum(inside.astype(jnp.int32) << jnp.arange(goals.shape[0])), 0)
+
+
 def _steer_start(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, state, target, key, sign=None):
     """An extension's first carry and its jitter (see `steer_one`)."""
     jit = jitter(cfg, key, sign)
@@ -185,11 +193,7 @@ def _steer_step(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, goals, target, jit
     arrived = ok & (jnp.sum(d_new * d_new) <= cfg.arrive * cfg.arrive)
     s = jnp.where(ok, s_new, s)
     centers = jnp.where(ok, c_new, centers)
-    hit = jnp.int32(0)
-    if goals is not None:
-        # Squares shrunk by 1e-4 m: a float32 hit here is a hit in the float64 referee.
-        inside = jnp.all(jnp.abs(s_new[:2] - goals[:, :2]) <= goals[:, 2:] - 1e-4, axis=-1)
-        hit = jnp.where(ok, jnp.sum(inside.astype(jnp.int32) << jnp.arange(goals.shape[0])), 0)
+    hit = jnp.int32(0) if goals is None else _goal_hits(s_new, goals, ok)
     out = (s, jnp.where(ok, u, 0.0), jnp.where(ok, dt, 0.0), hit)
     carry = (
         s,
@@ -324,8 +328,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
         c_new = circle_centers(robot, s_new, trig0=trig_new)
         clear_new = _step_clearance(sdf, robot, c_new, centers)
         ok = (clear_new > 0.0) & alive
-        inside = jnp.all(jnp.abs(s_new[:2] - goals[:, :2]) <= goals[:, 2:] - 1e-4, axis=-1)
-        hit = jnp.where(ok, jnp.sum(inside.astype(jnp.int32) << jnp.arange(goals.shape[0])), 0)
+        hit = _goal_hits(s_new, goals, ok)
         reached_n = reached | hit
         win = jax.lax.dynamic_slice(path, (jnp.clip(idx, 0, path.shape[0] - TRACK_WINDOW), 0),
                                     (TRACK_WINDOW, 2))
