@@ -92,12 +92,15 @@ def main(argv=None) -> int:
     ratios = {name: [] for name in configs}
     for cell in args.cells:
         family, grid = parse_cell(cell)
-        scenes = [load_published_instance(args.published, family, grid, i) for i in indices]
         for config in configs.values():  # compile (and read the memory) before timing
-            mg.plan(scenes[0], args.robot, "mgmm", config=config)
+            mg.plan(load_published_instance(args.published, family, grid, indices[0]),
+                    args.robot, "mgmm", config=config)
         rows = {name: [] for name in configs}
-        for scene in scenes:
+        for i in indices:
             for name, config in configs.items():
+                # Each run reads its own copy of the scene: the SDF grid is memoized per
+                # Scene object, and a shared one would be built by the first variant only.
+                scene = load_published_instance(args.published, family, grid, i)
                 t = time.perf_counter()
                 sol = mg.plan(scene, args.robot, "mgmm", config=config)
                 rows[name].append((time.perf_counter() - t, sol.solved,

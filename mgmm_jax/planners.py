@@ -104,7 +104,9 @@ class SequentialRRTConfig:
 # took MGMM from 0.83 / 1.08 / 0.96x DROMOS's median wall time to 0.69 / 0.72 / 0.70x on
 # random-4 / storage-16 / curve-9 (maze-9: 0.87 -> 0.64x), lengths 1-4 % shorter. DROMOS
 # with the same rollouts along its roadmap's paths: 0.95-1.05x (its paths are jagged).
-MGMM_SEARCH = SearchConfig(track=4, track_ahead=3, track_retry=10, fallback_after=3,
+# Since then the rollouts steer by pure pursuit (`SearchConfig.track_pursuit`) 2 points
+# (1 m) ahead, chosen on published 0-99 (README, "This round").
+MGMM_SEARCH = SearchConfig(track=4, track_retry=10, fallback_after=3,
                            track_turns=(0.0, 1.0, -1.0, 0.0))
 
 

@@ -111,9 +111,11 @@ def test_rollouts_turn_round_to_a_path_behind_them_the_way_they_are_told(empty):
     k = 25  # after 2.5 s: turning (slowly: nearly on the spot), not yet round
     assert theta[0, k] > 0.3 and theta[1, k] < -0.3
     assert np.sign(theta[2, k]) == np.sign(theta[3, k]) != 0
-    for b in range(4):  # all came round to heading -x and drove down the path
-        assert abs(np.cos(theta[b, -1]) + 1.0) < 0.1, theta[b, -1]
-        assert out["states"][b, -1, 0] < start[0] - 10.0
+    for b in range(4):  # all came round and drove down the path, heading -x
+        x = out["states"][b, 1:, 0]
+        assert x[-1] < start[0] - 10.0
+        k = int(np.argmax(x < start[0] - 10.0))  # 10 m down (at its end it dithers)
+        assert abs(np.cos(theta[b, k]) + 1.0) < 0.1, theta[b, k]
 
 
 def test_search_solved_by_its_first_rollouts(empty):
@@ -187,3 +189,35 @@ def test_only_clear_retrieved_paths_lead_the_rollouts(empty):
     around = np.array([[25.0, 42.5], [38.0, 30.0], [38.0, 20.0], [25.0, 7.5]])
     kept = _clear_paths(sdf, robot, {(0, 1): through, (0, 2): around})
     assert list(kept) == [(0, 2)]
+
+
+@pytest.mark.parametrize("radius", [3.0, 6.0])
+def test_pure_pursuit_rollouts_stay_on_a_curved_path(empty, radius):
+    """Along a circle (a tight and a wide one), a rollout that steers by pure pursuit
+    (`track_batch(pursuit=True)`: psi = atan(2 L sin(alpha) / d) toward the point `ahead` on the
+    path) keeps its rear axle on the circle; the heading law (psi = alpha) steers too
+    little and settles 0.2-0.3 m outside it, about the distance at which the rollouts of
+    published scenes hit the obstacles beside their paths."""
+    centre = np.array([25.0, 30.0])
+    ang = np.linspace(np.pi / 2, np.pi / 2 - 1.8 * np.pi, 400)  # clockwise from the top
+    arc = centre + radius * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    path, ends = resample_legs([arc], 0.5)
+    start = np.array([*arc[0], 0.0, 0.0, 0.0], np.float32)  # on the circle, tangent to it
+
+    def off_circle(pursuit):
+        robot = mg.make_robot("car")
+        pad = np.repeat(path[-1:], N, axis=0).astype(np.float32)
+        pad[: len(path)] = path
+        gates = np.full(MAX_GOALS + 1, len(path) - 1, np.int32)
+        zeros = np.zeros(2, np.int32)
+        out = track_batch(scene_sdf(empty), robot.to_device(), np.repeat(start[None], 2, 0),
+                          pad, np.int32(len(path)), gates, np.zeros(MAX_GOALS + 1, np.int32),
+                          zeros, zeros, zeros, np.int32((1 << empty.n_goals) - 1),
+                          device_key(0), np.uint32(0), pad_goals(empty.goals),
+                          SteerConfig(jitter=0.0), 200, 3, pursuit=pursuit)
+        xy = np.asarray(out[0])[0, 50:, :2]  # after 5 s, on its way round
+        assert np.ptp(np.arctan2(*(xy - centre).T[::-1])) > 2.0  # it went round, not off
+        return np.abs(np.linalg.norm(xy - centre, axis=1) - radius).max()
+
+    assert off_circle(True) < 0.05
+    assert off_circle(False) > 0.15

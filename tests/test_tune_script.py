@@ -41,9 +41,22 @@ def test_the_held_out_split_is_refused(tune, capsys):
     assert "held-out" in capsys.readouterr().err
 
 
-def test_a_tiny_comparison_end_to_end(tune, capsys):
+def test_a_tiny_comparison_end_to_end(tune, capsys, monkeypatch):
+    import mgmm_jax as mg
+
+    planned = []
+    real = mg.plan
+
+    def plan(scene, *args, **kw):
+        planned.append(scene)
+        return real(scene, *args, **kw)
+
+    monkeypatch.setattr(mg, "plan", plan)
     assert tune.main(["--published", str(TEST_DATA), "--cells", "random-4", "--instances",
                       "0", "--variant", "one=track_turns:(0.0,)"]) == 0
+    # Every run has its own Scene object, so each builds its own SDF grid (memoized per
+    # scene): with one shared scene the first variant alone paid for it.
+    assert len(planned) == 4 and len({id(s) for s in planned}) == 4
     out = capsys.readouterr().out
     assert "random-4 base: median" in out and "random-4 one: median" in out
     assert "solved 1/1" in out

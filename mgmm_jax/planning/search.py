@@ -158,6 +158,9 @@ class SearchConfig:
             way its PID picks; repeated over the `track` rollouts. Identical rollouts all
             take the same side: where that side is the wall (a car starting in a corridor
             facing away from its first leg), all of them stop.
+            track_pursuit: the rollouts steer by pure pursuit toward their target (the arc
+            through it), not by the heading error, which steers too little that close to
+            the robot and leaves it outside every curve of its path (`steer._control`).
         fallback_after: with a `fallback` guide given to `grouped_search`, the number of
             rescues started without a node reaching more goals after which the search
             switches to it, once (0: never): every filed node is filed again under the
@@ -188,10 +191,11 @@ class SearchConfig:
     track: int = 0
     track_steps: int = 256
     track_chunks: int = 8
-    track_ahead: int = 6
+    track_ahead: int = 2
     track_spacing: float = 0.5
     track_retry: int = 0
     track_turns: tuple = (0.0,)
+    track_pursuit: bool = True
     fallback_after: int = 0
 
 
@@ -593,7 +597,7 @@ def _track(s: _State, node: int = 0) -> int:
         out = track_batch(s.sdf, su.robot, tree.states[parents], pad, np.int32(n_path), gates,
                           bits, idx, gate, reached, np.int32(su.full), su.key,
                           np.uint32(_TRACK_INDEX + s.track_chunks), su.goals, cfg.steer,
-                          cfg.track_steps, cfg.track_ahead, side)
+                          cfg.track_steps, cfg.track_ahead, side, cfg.track_pursuit)
         s.track_chunks += 1
         states, controls, dts, steps, hits, idx, gate, reached = jax.device_get(out)
         ids, masks, steps = append_chains(tree, parents, states, controls, dts, steps, hits)

@@ -67,7 +67,7 @@ TURN_BEHIND = 2.0  # rad: a target this far off the heading is "behind" (see `_c
 
 
 def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, clear,
-             slow_at=None, side=None):
+             slow_at=None, side=None, pursuit=False):
     """PID on steering angle and on speed. Returns (u f[2], integ f[2], err f[2], dist).
 
     `trig` is (cos, sin) of the heading, computed once per step by the caller; `clear` is
@@ -77,6 +77,14 @@ def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, 
     next stop, its target being only a little ahead). `side` (f[]: +1 left, -1 right, 0
     either) fixes which way the robot turns toward a target more than `TURN_BEHIND` rad
     off its heading (a path tracker's rollouts try both ways round).
+
+    The steering angle wanted is the heading error itself (psi = alpha), or with `pursuit`
+    the pure-pursuit angle of the rear axle (the reference point) toward the target:
+    psi = atan(2 L sin(alpha) / d), the arc through the target, tangent to the heading
+    (this model's curvature is tan(psi) / L), and full lock for a target behind. An
+    extension aims at a point metres away, where psi = alpha turns harder than that arc
+    and gets round sooner; a path tracker aims ~1 m ahead, where psi = alpha steers about
+    half the arc's angle and settles 0.2-0.3 m outside a curve (`tests/test_track.py`).
     """
     bias, vcap, sgn = jit
     d = target - s[:2]
@@ -89,7 +97,15 @@ def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, 
         alpha = jnp.where((side != 0) & (jnp.abs(alpha) > TURN_BEHIND), side * jnp.abs(alpha),
                           alpha)
     # In reverse a positive steering angle turns the rear the other way: flip the sign.
-    psi_des = jnp.clip(sgn * (alpha + bias), -robot.psi_max, robot.psi_max)
+    if pursuit:
+        a = alpha + bias
+        # At the end of a path its last point is the target and d -> 0: the arc's angle
+        # is taken for d >= `arrive`, not full lock at the last moment.
+        k = jnp.arctan2(2.0 * robot.wheelbase * jnp.sin(a), jnp.maximum(dist, cfg.arrive))
+        psi_des = sgn * jnp.where(jnp.abs(a) > 0.5 * jnp.pi, jnp.sign(a) * robot.psi_max,
+                                  jnp.clip(k, -robot.psi_max, robot.psi_max))
+    else:
+        psi_des = jnp.clip(sgn * (alpha + bias), -robot.psi_max, robot.psi_max)
     turn = jnp.maximum(dot / jnp.maximum(dist, 1e-6), 0.15)  # cos(alpha), no trig
     near = jnp.clip(clear / cfg.slow_clearance, cfg.min_speed_frac, 1.0) if cfg.slow_clearance else 1.0
     stop = dist if slow_at is None else jnp.sqrt(jnp.sum((slow_at - s[:2]) ** 2))
@@ -286,7 +302,7 @@ TRACK_WINDOW = 8  # path points searched ahead per step for the robot's place on
 
 def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahead: int, state,
               path, n_path, gates, gate_bits, idx0, gate0, reached0, full, key, goals,
-              side=None):
+              side=None, pursuit=True):
     """One path-tracking rollout (pure; vmapped by `track_batch`): the extension's PID
     drives toward a target that moves along a polyline, `ahead` points beyond the robot's
     place on it (its nearest point among the next `TRACK_WINDOW`, never going back), and
@@ -302,6 +318,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
             reached0 i32[] the goals its start state has reached; full i32[] every goal.
         goals: f32[G,4] goal squares (`pad_goals`).
         side: f32[] which way round the robot turns to a target behind it (`_control`).
+        pursuit: steer by pure pursuit (`_control`; static), else by the heading error.
 
     Returns:
         states f32[K+1,dx], controls f32[K,2], dt f32[K], steps i32[], hits i32[K] (as
@@ -322,7 +339,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
         s, trig, centers, clear, integ, prev, alive, steps, idx, gate, reached = carry
         target, stop = aim(idx, gate)
         u, integ_n, err, _ = _control(robot, cfg, s, trig, target, integ, prev, jit, clear,
-                                      slow_at=stop, side=side)
+                                      slow_at=stop, side=side, pursuit=pursuit)
         s_new = rk4(robot, s, u, dt, cfg.n_sub, trig0=trig)
         trig_new = (jnp.cos(s_new[2]), jnp.sin(s_new[2]))
         c_new = circle_centers(robot, s_new, trig0=trig_new)
@@ -361,7 +378,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
     clear0 = _step_clearance(sdf, robot, c0, c0)
     target0, stop0 = aim(idx0, gate0)
     _, _, err0, _ = _control(robot, cfg, state, trig0, target0, zero, zero, jit, clear0,
-                             slow_at=stop0, side=side)
+                             slow_at=stop0, side=side, pursuit=pursuit)
     init = (state, trig0, c0, clear0, zero, err0, (reached0 & full) != full, jnp.int32(0),
             idx0, gate0, reached0)
     carry, (states, controls, dts, hits) = jax.lax.scan(body, init, None, length=max_steps)
@@ -369,18 +386,18 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
     return states, controls, dts, carry[7], hits, carry[8], carry[9], carry[10]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "max_steps", "ahead"))
+@functools.partial(jax.jit, static_argnames=("cfg", "max_steps", "ahead", "pursuit"))
 def track_batch(sdf: SdfGrid, robot: Robot, states, path, n_path, gates, gate_bits, idx,
                 gate, reached, full, key, index, goals, cfg: SteerConfig, max_steps: int,
-                ahead: int, side=None):
+                ahead: int, side=None, pursuit: bool = True):
     """`track_one` over B rollouts of one path: states f32[B,dx], idx / gate / reached
     i32[B] (each rollout's resume point), side f32[B] (each rollout's way round to a
     target behind it; 0 where None); the keys are split from `fold_in(key, index)`
-    (jitted)."""
+    (jitted; `pursuit` static, see `track_one`)."""
     keys = jax.random.split(jax.random.fold_in(key, index), states.shape[0])
     if side is None:
         side = jnp.zeros(states.shape[0], jnp.float32)
-    fn = functools.partial(track_one, sdf, robot, cfg, max_steps, ahead)
+    fn = functools.partial(track_one, sdf, robot, cfg, max_steps, ahead, pursuit=pursuit)
     return jax.vmap(fn, in_axes=(0, None, None, None, None, 0, 0, 0, None, 0, None, 0))(
         states, path, n_path, gates, gate_bits, idx, gate, reached, full, keys, goals, side)
 
