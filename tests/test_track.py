@@ -194,14 +194,14 @@ def test_only_clear_retrieved_paths_lead_the_rollouts(empty):
 @pytest.mark.parametrize("radius", [3.0, 6.0])
 def test_pure_pursuit_rollouts_stay_on_a_curved_path(empty, radius):
     """Along a circle (a tight and a wide one), a rollout that steers by pure pursuit
-    (`track_batch(pursuit=True)`: psi = atan(2 L sin(alpha) / d) toward the point `ahead` on the
-    path) keeps its rear axle on the circle; the heading law (psi = alpha) steers too
-    little and settles 0.2-0.3 m outside it, about the distance at which the rollouts of
-    published scenes hit the obstacles beside their paths."""
+    (`track_batch(pursuit=True)`: psi = atan(2 L sin(alpha) / d) toward the point `ahead`
+    on the path) keeps its rear axle on the circle; the heading law (psi = alpha) steers
+    too little and settles 0.2-0.3 m outside it, about the distance at which the rollouts
+    of published scenes hit the obstacles beside their paths."""
     centre = np.array([25.0, 30.0])
     ang = np.linspace(np.pi / 2, np.pi / 2 - 1.8 * np.pi, 400)  # clockwise from the top
     arc = centre + radius * np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    path, ends = resample_legs([arc], 0.5)
+    path, _ = resample_legs([arc], 0.5)
     start = np.array([*arc[0], 0.0, 0.0, 0.0], np.float32)  # on the circle, tangent to it
 
     def off_circle(pursuit):
