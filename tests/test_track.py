@@ -48,8 +48,10 @@ def empty(example_scenes):
     return dataclasses.replace(s, name="empty-4", obstacles=())
 
 
-def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None, side=None):
+def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None, side=None,
+              cfg=None, pursuit=True):
     robot = mg.make_robot("car")
+    cfg = SteerConfig() if cfg is None else cfg
     state = robot.start_state(scene.start).astype(np.float32) if start is None else start
     pad = np.repeat(path[-1:], N, axis=0).astype(np.float32)
     pad[: len(path)] = path
@@ -60,8 +62,8 @@ def _rollouts(scene, path, order, ends, b=4, steps=512, ahead=3, start=None, sid
     zeros = np.zeros(b, np.int32)
     out = track_batch(scene_sdf(scene), robot.to_device(), np.repeat(state[None], b, 0), pad,
                       np.int32(len(path)), gates, bits, zeros, zeros, zeros, np.int32(full),
-                      device_key(0), np.uint32(0), pad_goals(scene.goals), SteerConfig(),
-                      steps, ahead, side)
+                      device_key(0), np.uint32(0), pad_goals(scene.goals), cfg,
+                      steps, ahead, side, pursuit)
     names = ("states", "controls", "dt", "steps", "hits", "idx", "gate", "reached")
     return robot, dict(zip(names, jax.device_get(out)))
 
@@ -205,17 +207,9 @@ def test_pure_pursuit_rollouts_stay_on_a_curved_path(empty, radius):
     start = np.array([*arc[0], 0.0, 0.0, 0.0], np.float32)  # on the circle, tangent to it
 
     def off_circle(pursuit):
-        robot = mg.make_robot("car")
-        pad = np.repeat(path[-1:], N, axis=0).astype(np.float32)
-        pad[: len(path)] = path
-        gates = np.full(MAX_GOALS + 1, len(path) - 1, np.int32)
-        zeros = np.zeros(2, np.int32)
-        out = track_batch(scene_sdf(empty), robot.to_device(), np.repeat(start[None], 2, 0),
-                          pad, np.int32(len(path)), gates, np.zeros(MAX_GOALS + 1, np.int32),
-                          zeros, zeros, zeros, np.int32((1 << empty.n_goals) - 1),
-                          device_key(0), np.uint32(0), pad_goals(empty.goals),
-                          SteerConfig(jitter=0.0), 200, 3, pursuit=pursuit)
-        xy = np.asarray(out[0])[0, 50:, :2]  # after 5 s, on its way round
+        _, out = _rollouts(empty, path, [], [], b=2, steps=200, start=start,
+                           cfg=SteerConfig(jitter=0.0), pursuit=pursuit)
+        xy = out["states"][0, 50:, :2]  # after 5 s, on its way round
         assert np.ptp(np.arctan2(*(xy - centre).T[::-1])) > 2.0  # it went round, not off
         return np.abs(np.linalg.norm(xy - centre, axis=1) - radius).max()
 
