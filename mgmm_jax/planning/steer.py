@@ -96,16 +96,14 @@ def _control(robot: Robot, cfg: SteerConfig, s, trig, target, integ, prev, jit, 
     if side is not None:
         alpha = jnp.where((side != 0) & (jnp.abs(alpha) > TURN_BEHIND), side * jnp.abs(alpha),
                           alpha)
-    # In reverse a positive steering angle turns the rear the other way: flip the sign.
+    psi = alpha + bias
     if pursuit:
-        a = alpha + bias
         # At the end of a path its last point is the target and d -> 0: the arc's angle
         # is taken for d >= `arrive`, not full lock at the last moment.
-        k = jnp.arctan2(2.0 * robot.wheelbase * jnp.sin(a), jnp.maximum(dist, cfg.arrive))
-        psi_des = sgn * jnp.where(jnp.abs(a) > 0.5 * jnp.pi, jnp.sign(a) * robot.psi_max,
-                                  jnp.clip(k, -robot.psi_max, robot.psi_max))
-    else:
-        psi_des = jnp.clip(sgn * (alpha + bias), -robot.psi_max, robot.psi_max)
+        arc = jnp.arctan2(2.0 * robot.wheelbase * jnp.sin(psi), jnp.maximum(dist, cfg.arrive))
+        psi = jnp.where(jnp.abs(psi) > 0.5 * jnp.pi, jnp.sign(psi) * robot.psi_max, arc)
+    # In reverse a positive steering angle turns the rear the other way: flip the sign.
+    psi_des = jnp.clip(sgn * psi, -robot.psi_max, robot.psi_max)
     turn = jnp.maximum(dot / jnp.maximum(dist, 1e-6), 0.15)  # cos(alpha), no trig
     near = jnp.clip(clear / cfg.slow_clearance, cfg.min_speed_frac, 1.0) if cfg.slow_clearance else 1.0
     stop = dist if slow_at is None else jnp.sqrt(jnp.sum((slow_at - s[:2]) ** 2))
@@ -304,7 +302,8 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
               path, n_path, gates, gate_bits, idx0, gate0, reached0, full, key, goals,
               side=None, pursuit=True):
     """One path-tracking rollout (pure; vmapped by `track_batch`): the extension's PID
-    drives toward a target that moves along a polyline, `ahead` points beyond the robot's
+    (steering by pure pursuit unless `pursuit` is False, see `_control`) drives toward a
+    target that moves along a polyline, `ahead` points beyond the robot's
     place on it (its nearest point among the next `TRACK_WINDOW`, never going back), and
     that stops at the next gate (a goal's place on the path) until that goal's square is
     entered; the robot slows down near the gate, not near its target. It stops before the first step that is not certainly valid, as `steer_one`
