@@ -303,11 +303,11 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
               side=None, pursuit=True):
     """One path-tracking rollout (pure; vmapped by `track_batch`): the extension's PID
     (steering by pure pursuit unless `pursuit` is False, see `_control`) drives toward a
-    target that moves along a polyline, `ahead` points beyond the robot's
-    place on it (its nearest point among the next `TRACK_WINDOW`, never going back), and
-    that stops at the next gate (a goal's place on the path) until that goal's square is
-    entered; the robot slows down near the gate, not near its target. It stops before the first step that is not certainly valid, as `steer_one`
-    does, or when every goal of `full` is reached.
+    target that moves along a polyline, `ahead` points beyond the robot's place on it (its
+    nearest point among the next `TRACK_WINDOW`, never going back), and that stops at the
+    next gate (a goal's place on the path) until that goal's square is entered; the robot
+    slows down near the gate, not near its target. It stops before the first step that is
+    not certainly valid, as `steer_one` does, or when every goal of `full` is reached.
 
     Args:
         path: f32[N,2] the polyline (its first n_path points; the rest padding).
