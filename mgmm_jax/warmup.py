@@ -18,7 +18,7 @@ import functools
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -135,6 +135,24 @@ def _edge_point_counts() -> list[int]:
                    for hi in (2.0, 4.0, math.inf)})
 
 
+def _warm_steering(sdf, robot, scene, planner: str) -> None:
+    """Call `steer_iteration` once at `planner`'s batch, steps and steering config."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mgmm_jax.planners import planner_config
+    from mgmm_jax.planning.extend import device_key
+    from mgmm_jax.planning.steer import pad_goals, steer_iteration
+
+    config = planner_config(planner)
+    search = getattr(config, "search", None) or config.rrt
+    b = search.batch
+    states = np.repeat(robot.start_state(scene.start).astype(np.float32)[None], b, axis=0)
+    steer_iteration(sdf, robot.to_device(), states, states[:, :2] + np.float32(1.0),
+                    device_key(0), np.uint32(0), search.steer, search.max_steps,
+                    jnp.asarray(pad_goals(scene.goals)), np.zeros(b, np.float32))
+
+
 def warm_scene_for(memory):
     """A scene of `memory`'s cell that no benchmark plans (a generated environment of a far
     seed), for compiling the memory's retrieval at its shapes."""
@@ -197,8 +215,15 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None,
                 map_rows(functools.partial(_edge_clear, sdf, radius=half_width(robot),
                                            n_points=k), xy, xy + 1.0)
         for name in planners:
+            # The extension kernel at the planner's shape, called as `extend_tree` calls it:
+            # a plan that never extends its tree (MGMM's rollouts can solve a scene alone)
+            # would leave it to the first timed run that does.
+            _warm_steering(sdf, robot, scene, name)
             if name != "mgmm":
-                plan(scene, robot, name, seed=0, time_limit=30.0)
+                # One goal reaches every kernel shape of the classical planners (goals are
+                # padded to a fixed count, the tour is host code) in a fraction of the time.
+                plan(replace(scene, goals=scene.goals[:1]), robot, name, seed=0,
+                     time_limit=30.0)
                 continue
             from mgmm_jax.errors import MgmmError
 

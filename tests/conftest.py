@@ -4,11 +4,16 @@ with a clear message when it is missing."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 import mgmm_jax as mg
+
+# Kernels trace as a library user's do; tests/test_aot.py turns the exported kernels on
+# where it tests them (subprocesses inherit the switch).
+os.environ.setdefault("MGMM_JAX_AOT", "0")
 
 ROOT = Path(__file__).resolve().parents[1]
 TEST_DATA = ROOT / "tests" / "data" / "paper-instances"

@@ -20,14 +20,13 @@ Shapes are padded to buckets (obstacles to a power of two >= 64, points to a pow
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mgmm_jax import pytree
+from mgmm_jax import aot, pytree
 from mgmm_jax.world.scene import Circle, Scene, edge_arrays
 
 CIRCLE_SIDES = 32
@@ -336,7 +335,7 @@ def pool_image(occ, image: int):
     return occ.reshape(occ.shape[:-2] + (image, f, image, f)).mean(axis=(-3, -1))
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
+@aot.jit(static_argnames=("cfg",))
 def _raster_kernel(geom: SceneGeom, cfg: RasterConfig):
     rot, shift = identity_moves(geom)
     return pool_image(fine_occupancy(geom, rot, shift, cfg.fine), cfg.image)

@@ -19,13 +19,13 @@ the retrieved clusters (`Memory.combine`):
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mgmm_jax import aot
 from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import POINT_TOL, cell_pairs
 from mgmm_jax.memory.encoder import EncoderConfig, encode
@@ -48,7 +48,7 @@ def _latent_distances(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg:
     return jnp.where(cvalid, d, jnp.inf), lat
 
 
-@functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k"))
+@aot.jit(static_argnames=("enc", "rcfg", "k"))
 def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: RasterConfig,
                     k: int):
     """(i32[K,k] nearest clusters, f32[K,k] latent distances, f32[K,D] latents) of a scene.
@@ -101,7 +101,7 @@ def _cluster_hits(geom, pts, owner, n_pairs: int, n_c: int, rcfg: RasterConfig,
     return per[:-1].reshape(n_pairs, n_c), win
 
 
-@functools.partial(jax.jit, static_argnames=("enc", "rcfg", "k", "out", "by_cost", "window"))
+@aot.jit(static_argnames=("enc", "rcfg", "k", "out", "by_cost", "window"))
 def ranked_kernel(params, geom, centroids, cvalid, lengths, pts, owner, counts, line, lmask,
                   detour, enc: EncoderConfig, rcfg: RasterConfig, k: int, out: int,
                   by_cost: bool, window: int = 1):

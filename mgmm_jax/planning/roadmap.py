@@ -13,13 +13,13 @@ from __future__ import annotations
 import dataclasses
 import functools
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from mgmm_jax import aot
 from mgmm_jax.planning.extend import check_deadline
 from mgmm_jax.robots.models import Robot
 from mgmm_jax.world.scene import Scene
@@ -79,7 +79,7 @@ class Roadmap:
         return np.asarray(out)
 
 
-@functools.partial(jax.jit, static_argnames=("n_points",))
+@aot.jit(static_argnames=("n_points",))
 def _edge_clear(sdf: SdfGrid, a, b, radius, n_points: int):
     """bool[E]: every point at fractions 0..1 (n_points) of a->b clears the disc radius."""
     t = jnp.linspace(0.0, 1.0, n_points)

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mgmm_jax import aot
 from mgmm_jax.errors import PlanningError
 from mgmm_jax.robots.models import Robot, circle_centers, rk4
 from mgmm_jax.world.scene import Scene
@@ -263,7 +264,7 @@ def _steer_many(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, st
     return swap(path), swap(controls), swap(dts), carry[7], carry[8], swap(hits)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))
+@aot.jit(static_argnames=("cfg", "max_steps"))
 def steer_batch(sdf: SdfGrid, robot: Robot, states, targets, keys, cfg: SteerConfig,
                 max_steps: int, goals=None, signs=None):
     """`steer_one` over a batch: states f32[B,dx], targets f32[B,2], keys [B] and optional
@@ -285,7 +286,7 @@ def steer_batch(sdf: SdfGrid, robot: Robot, states, targets, keys, cfg: SteerCon
     return jax.tree_util.tree_map(lambda x: x.reshape(b, *x.shape[2:]), out)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "max_steps"))
+@aot.jit(static_argnames=("cfg", "max_steps"))
 def steer_iteration(sdf: SdfGrid, robot: Robot, states, targets, key, index, cfg: SteerConfig,
                     max_steps: int, goals=None, signs=None):
     """`steer_batch` with the per-extension keys split from `fold_in(key, index)` inside the
@@ -385,7 +386,7 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
     return states, controls, dts, carry[7], hits, carry[8], carry[9], carry[10]
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "max_steps", "ahead", "pursuit"))
+@aot.jit(static_argnames=("cfg", "max_steps", "ahead", "pursuit"))
 def track_batch(sdf: SdfGrid, robot: Robot, states, path, n_path, gates, gate_bits, idx,
                 gate, reached, full, key, index, goals, cfg: SteerConfig, max_steps: int,
                 ahead: int, side=None, pursuit: bool = True):

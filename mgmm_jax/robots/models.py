@@ -9,14 +9,13 @@ State order: ``s = (x, y, theta, psi, v, theta_1, ..., theta_N)``; control ``u =
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mgmm_jax import pytree
+from mgmm_jax import aot, pytree
 from mgmm_jax.errors import RobotError
 
 BODY_LENGTH_SNAKE = 0.66  # l in the trailer equation
@@ -408,7 +407,7 @@ def body_corners(robot: Robot, s) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
-@functools.partial(jax.jit, static_argnames=("n_sub",))
+@aot.jit(static_argnames=("n_sub",))
 def _simulate_jit(robot: Robot, states, controls, dt, n_sub: int):
     return rk4(robot, states, controls, dt, n_sub)
 

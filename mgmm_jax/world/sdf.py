@@ -32,7 +32,6 @@ has half the error at a fraction of the cost.
 
 from __future__ import annotations
 
-import functools
 import math
 import weakref
 
@@ -40,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mgmm_jax import pytree
+from mgmm_jax import aot, pytree
 from mgmm_jax.robots.models import Robot, circle_centers
 from mgmm_jax.world.scene import Scene
 
@@ -146,7 +145,7 @@ def _tile_pairs(segs: np.ndarray, origin, cell: float, n_tiles_xy):
 PAIR_CHUNK = 8192  # (tile, segment) pairs per kernel call: one compiled shape for every scene
 
 
-@functools.partial(jax.jit, donate_argnums=(3,))
+@aot.jit(donate_argnums=(3,))
 def _tile_sq_distances(offset, seg_d, tile_id, acc, cell):
     """Fold one chunk of (tile, segment) pairs into the per-node squared minimum distance.
 
@@ -213,14 +212,14 @@ def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
     return np.cumsum(toggles.reshape(h, w + 1)[:, :w], axis=1) > 0.5
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@aot.jit(static_argnums=0)
 def _full_acc(rows):
     """f32[rows, T*T] of BAND squared, made by one compiled call (an eager `jnp.full` costs
     a few dispatches more)."""
     return jnp.full((rows, _TILE * _TILE), BAND * BAND, dtype=jnp.float32)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@aot.jit(static_argnums=0)
 def _zero_toggles(n):
     return jnp.zeros(n, jnp.float32)
 
@@ -228,13 +227,13 @@ def _zero_toggles(n):
 CROSS_CHUNK = 32768  # scanline crossings per scatter call: one compiled shape
 
 
-@functools.partial(jax.jit, donate_argnums=(0,))
+@aot.jit(donate_argnums=(0,))
 def _add_crossings(toggles, idx, sign):
     """Scatter-add one chunk of crossings (padding: the last, unused bin) in place."""
     return toggles.at[idx].add(sign)
 
 
-@functools.partial(jax.jit, static_argnames=("shape",))
+@aot.jit(static_argnames=("shape",))
 def _finish(acc, toggles, shape):
     """f32[H,W] signed distance from the per-tile squared distances and the crossings."""
     h, w = shape
@@ -420,10 +419,10 @@ def valid_kernel(sdf: SdfGrid, robot: Robot, states):
     return ok & bounds_ok(robot, states)
 
 
-_valid_jit = jax.jit(valid_kernel)
+_valid_jit = aot.jit(valid_kernel)
 
 
-@jax.jit
+@aot.jit
 def _certify_kernel(sdf: SdfGrid, robot: Robot, states):
     """(state certified valid bool[...], body certified free of obstacles bool[..., NB]).
 
