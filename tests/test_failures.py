@@ -418,3 +418,20 @@ def test_cli_unsolved_run_prints_the_goals_and_keeps_the_partial(monkeypatch, tm
     assert not sol.solved and len(sol.states) == 0 and sorted(sol.partial.goal_order) == [0, 1]
     assert verify_partial(mg.load_scene(SMALL), sol.partial, solution_robot(sol)).ok
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("k", [2, 4])
+def test_free_blocks_kernel_matches_the_host_pooling(k):
+    """`_free_blocks` (the reachability test's device pass) = threshold, window, then the
+    host reference `_pool`'s k x k any."""
+    from mgmm_jax.world.reach import _free_blocks, _pool
+
+    rng = np.random.default_rng(k)
+    values = rng.uniform(-1, 1, (64, 128)).astype(np.float32)
+    window = np.array([3, 61, 5, 120], np.int32)
+    free = values > 0.3
+    inside = np.zeros_like(free)
+    inside[3:61, 5:120] = True
+    got = np.asarray(_free_blocks(values, np.float32(0.3), window, k))
+    assert got.shape == (64 // k, 128 // k)
+    assert np.array_equal(got, _pool(free & inside, k))

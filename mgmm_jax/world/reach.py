@@ -11,46 +11,73 @@ obstacles and stays within `offset` = |rear + w| of the reference point. On the 
 node values are exact distances, such a path keeps to nodes with value > w - h/sqrt(2)
 (1-Lipschitz), 8-connected. If no such node of the start's component lies within
 `offset + h` of a goal square, that goal is unreachable: no planner can reach it. The test
-costs ~3-5 ms on the 1088 x 1088 grid of a 50 m scene (`scipy.ndimage.label` on 2 x 2
-blocks; measured on a loaded 2-core machine, ~16 ms before the blocks).
+costs ~2-3 ms on the 1088 x 1088 grid of a 50 m scene (`scipy.ndimage.label` on 4 x 4
+blocks for the car; measured on a loaded 2-core machine, ~16 ms before the blocks, 4-5 ms
+with 2 x 2 blocks).
 """
 
 from __future__ import annotations
 
 import math
 
+import jax.numpy as jnp
 import numpy as np
 
+from mgmm_jax import aot
 from mgmm_jax.errors import PlanningError
 from mgmm_jax.robots.models import Robot, body_corners
 from mgmm_jax.world.scene import Scene, points_in_obstacles
 from mgmm_jax.world.sdf import SdfGrid
 
 
-def _pool2(mask: np.ndarray) -> np.ndarray:
-    """bool[ceil(n0/2), ceil(n1/2)]: each 2 x 2 block of `mask` holds a True."""
+def _pool(mask: np.ndarray, k: int) -> np.ndarray:
+    """bool[ceil(n0/k), ceil(n1/k)]: each k x k block of `mask` holds a True (host
+    reference of `_free_blocks`)."""
     n0, n1 = mask.shape
-    m = np.zeros((n0 + n0 % 2, n1 + n1 % 2), dtype=bool)
+    m = np.zeros((-(-n0 // k) * k, -(-n1 // k) * k), dtype=bool)
     m[:n0, :n1] = mask
-    return m[0::2, 0::2] | m[1::2, 0::2] | m[0::2, 1::2] | m[1::2, 1::2]
+    rows = np.logical_or.reduce([m[r::k] for r in range(k)])
+    return np.logical_or.reduce([rows[:, c::k] for c in range(k)])
+
+
+@aot.jit(static_argnames=("k",))
+def _free_blocks(values, threshold, window, k: int):
+    """bool[H/k, W/k]: the k x k blocks holding a node with value > threshold inside the
+    window i32[4] (row0, row1, col0, col1, half-open) of the grid f32[H, W] (H, W multiples
+    of k: SDF grid sides are multiples of 64). One fused pass on the device, ~10x the numpy
+    version's speed, and only the blocks come back to the host."""
+    h, w = values.shape
+    rows = jnp.arange(h)[:, None]
+    cols = jnp.arange(w)[None, :]
+    ok = ((values > threshold) & (rows >= window[0]) & (rows < window[1])
+          & (cols >= window[2]) & (cols < window[3]))
+    return ok.reshape(h // k, k, w // k, k).any(axis=(1, 3))
 
 
 def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
     """Indices of the goals that are certainly unreachable from the start (often empty).
 
-    The free nodes are labelled on 2 x 2 blocks (a block is free when one of its nodes is):
+    The free nodes are labelled on k x k blocks (a block is free when one of its nodes is):
     an 8-connected path of nodes maps to an 8-connected path of their blocks, so the
-    blocks' components only merge the nodes' (the test stays sound, ~4x cheaper; it can
-    miss a wall thinner than two grid cells)."""
+    blocks' components only merge the nodes' (the test stays sound, and labelling costs
+    ~1/k^2). It can miss a wall only where the band of nodes that are not free is narrower
+    than about 3 k nodes; that band is at least 2 (w - h/sqrt(2)) wide around any obstacle
+    (every node within w - h/sqrt(2) of it), so k is the largest power of two (at most 8)
+    that this width allows: 4 for the car (a 0.83 m band, 16 nodes), 2 for the snake
+    (0.43 m). On a 1088 x 1088 grid the car's test took 4.9 ms with 2 x 2 blocks, ~2 ms
+    with 4 x 4 (labelling 2.6 -> 0.7 ms)."""
     from scipy import ndimage
 
-    values = np.asarray(sdf.values)
+    values = sdf.values
     origin = np.asarray(sdf.origin, dtype=np.float64)
     h = float(sdf.cell)
     rect = np.asarray(robot.rect, dtype=np.float64)
     w = 0.5 * (rect[3] - rect[2])
     offset = abs(rect[0] + w)
-    free = values > w - h / math.sqrt(2.0) - 1e-4
+    threshold = w - h / math.sqrt(2.0) - 1e-4
+    k = 2
+    while k < 8 and 3 * (2 * k) * h <= 2 * (w - h / math.sqrt(2.0)):
+        k *= 2
     b = np.asarray(scene.bounds, dtype=np.float64)
     ys = origin[1] + h * np.arange(values.shape[0])
     xs = origin[0] + h * np.arange(values.shape[1])
@@ -59,15 +86,14 @@ def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
     y1 = int(np.searchsorted(ys, b[3] - w + h, side="right"))
     x0 = int(np.searchsorted(xs, b[0] + w - h, side="left"))
     x1 = int(np.searchsorted(xs, b[2] - w + h, side="right"))
-    inside = np.zeros_like(free)
-    inside[y0:y1, x0:x1] = True
-    free &= inside
-    labels, _ = ndimage.label(_pool2(free), structure=np.ones((3, 3), dtype=bool))
+    blocks = np.asarray(_free_blocks(values, np.float32(threshold),
+                                     np.array([y0, y1, x0, x1], np.int32), k))
+    labels, _ = ndimage.label(blocks, structure=np.ones((3, 3), dtype=bool))
     start = np.asarray(scene.start[:2], dtype=np.float64)
     th = float(scene.start[2])
     centre = start + (rect[0] + w) * np.array([math.cos(th), math.sin(th)])
     i, j = np.round((centre[::-1] - origin[::-1]) / h).astype(int)
-    win = labels[max(i - 2, 0) // 2:(i + 2) // 2 + 1, max(j - 2, 0) // 2:(j + 2) // 2 + 1]
+    win = labels[max(i - 2, 0) // k:(i + 2) // k + 1, max(j - 2, 0) // k:(j + 2) // k + 1]
     comps = np.unique(win[win > 0])
     if not len(comps):
         # A valid start always has a free node this close (its disc is clear); none means
@@ -81,7 +107,7 @@ def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
         if gx1 <= gx0 or gy1 <= gy0:
             out.append(g)
             continue
-        near = labels[gy0 // 2:(gy1 - 1) // 2 + 1, gx0 // 2:(gx1 - 1) // 2 + 1]
+        near = labels[gy0 // k:(gy1 - 1) // k + 1, gx0 // k:(gx1 - 1) // k + 1]
         if not np.isin(near, comps).any():
             out.append(g)
     return out
