@@ -45,16 +45,24 @@ def make_config(fields: dict):
     """A `MgmmConfig` with `fields` applied (see the module doc)."""
     from mgmm_jax.planners import MGMM_SEARCH, MgmmConfig
 
+    from mgmm_jax.memory.guide import MapConfig
+
     steer = {k.split(".", 1)[1]: v for k, v in fields.items() if k.startswith("steer.")}
+    map_ = {k.split(".", 1)[1]: v for k, v in fields.items() if k.startswith("map.")}
     search = {k: v for k, v in fields.items()
-              if not k.startswith("steer.") and hasattr(MGMM_SEARCH, k)}
-    top = {k: v for k, v in fields.items() if not k.startswith("steer.") and k not in search}
+              if "." not in k and hasattr(MGMM_SEARCH, k)}
+    top = {k: v for k, v in fields.items() if "." not in k and k not in search}
     for k in top:
         if k not in {f.name for f in dataclasses.fields(MgmmConfig)}:
-            raise ValueError(f"unknown field {k!r}: not a SearchConfig, SteerConfig or "
-                             f"MgmmConfig field")
+            raise ValueError(f"unknown field {k!r}: not a SearchConfig, SteerConfig, "
+                             f"MapConfig or MgmmConfig field")
+    for k in map_:
+        if k not in {f.name for f in dataclasses.fields(MapConfig)}:
+            raise ValueError(f"unknown field map.{k!r}: not a MapConfig field")
     if steer:
         search["steer"] = dataclasses.replace(MGMM_SEARCH.steer, **steer)
+    if map_:
+        top["map"] = dataclasses.replace(MapConfig(), **map_)
     return MgmmConfig(search=dataclasses.replace(MGMM_SEARCH, **search), **top)
 
 

@@ -96,6 +96,11 @@ class MapConfig:
         max_vertices: cap on the map's sampled vertices (an even random subset beyond it).
         neighbors, max_edge, edge_step: the kNN edges (m) and their check spacing (m). At
             max_edge 4 m the check shares its compiled kernel with the roadmap's 2-4 m class.
+            10 neighbours, not 15: published 0-99 of all 12 cells, every variant in turn in
+            one process per core (`experiments/tune_mgmm.py --variant
+            nb10=map.neighbors:10`), median wall 0.977x (geometric mean; 0.94-1.04 per
+            cell), 1,193 of 1,200 solved either way, lengths the same (geometric mean
+            1.000); 5 tries instead of 10 gave 0.992x, both together 0.976x.
         stand_in_step: m between the vertices of a stand-in (retrieved) path.
         dedupe: m; sample around one path point per square of this side (the first
             path's), not around every path's own points (0: every point): where paths
@@ -125,7 +130,7 @@ class MapConfig:
     radius: float = 2.0
     thin: float = 1.0
     max_vertices: int = 3000
-    neighbors: int = 15
+    neighbors: int = 10
     max_edge: float = 4.0
     edge_step: float = 0.2
     stand_in_step: float = 1.0
