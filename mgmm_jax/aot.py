@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 _DIR: Path | None = None
 _KERNELS: weakref.WeakSet = weakref.WeakSet()  # every Kernel, to forget what it loaded
+_ARRAY = None  # jaxlib's ArrayImpl, read in `enable` (making an array starts the backend)
 _MISSING = object()
 SUFFIX = ".jaxexport"
 
@@ -61,7 +62,7 @@ def enable(path) -> Path | None:
     """Load and store exported kernels under `path` from now on; returns the folder, or None
     (AOT stays off) when `MGMM_JAX_AOT=0`, serialization is unavailable or the folder cannot
     be made."""
-    global _DIR
+    global _DIR, _ARRAY
     if os.environ.get("MGMM_JAX_AOT", "1") == "0" or not available():
         return None
     path = Path(path)
@@ -71,6 +72,7 @@ def enable(path) -> Path | None:
         return None
     if path != _DIR:
         _forget()
+    _ARRAY = type(jax.numpy.zeros(0))
     _DIR = path
     return path
 
@@ -109,9 +111,6 @@ def _environment() -> tuple:
 
     return (jax.__version__, jaxlib.__version__, jax.default_backend(),
             bool(jax.config.jax_enable_x64), source_hash())
-
-
-_ARRAY = type(jax.numpy.zeros(0))  # jaxlib's ArrayImpl
 
 
 def _leaf_aval(x):
@@ -189,7 +188,10 @@ class Kernel:
         avals = tuple([_leaf_aval(x) for x in leaves])
         if None in avals:
             return None
-        if dataclasses.is_dataclass(v):  # frozen pytree dataclasses only (see the class doc)
+        if dataclasses.is_dataclass(v) and v.__dataclass_params__.frozen:  # (class doc)
+            # A strong reference: it keeps the last SDF grid alive until the next scene's
+            # call. Measured with a weak one instead (car and snake plans in turn, one
+            # core): the next grid's build took 30-35 ms against 21-28 ms.
             self._memo[i] = (v, leaves, (tree, avals))
         return leaves, (tree, avals)
 
@@ -258,22 +260,31 @@ class Kernel:
         path = _DIR / f"{self.__module__}.{self.__qualname__}-{digest}{SUFFIX}"
         from jax import export
 
+        structs = [_struct(a) for a in avals]
         exported = None
         try:
             exported = export.deserialize(bytearray(path.read_bytes()))
+            if [(a.shape, a.dtype) for a in exported.in_avals] != [(a.shape, a.dtype)
+                                                                    for a in structs]:
+                raise ValueError("its argument shapes are not this call's")
         except FileNotFoundError:
             pass
         except Exception as exc:  # noqa: BLE001 - a damaged file is exported again
             log.warning("aot: %s does not read back (%s: %s); exporting it again", path,
                         type(exc).__name__, exc)
+            exported = None
         if exported is None:
             try:
-                exported = export.export(plain)(*[_struct(a) for a in avals])
-                write_bytes_atomic(path, exported.serialize())
+                exported = export.export(plain)(*structs)
+                data = exported.serialize()
             except Exception as exc:  # noqa: BLE001 - the kernel still runs, traced
                 log.info("aot: %s runs traced (export failed: %s: %s)", self.__qualname__,
                          type(exc).__name__, exc)
                 return plain
+            try:
+                write_bytes_atomic(path, data)
+            except OSError as exc:  # a read-only cache: this process still uses it
+                log.info("aot: cannot write %s: %s", path, exc)
             log.debug("aot: exported %s to %s", self.__qualname__, path)
         return jax.jit(exported.call, donate_argnums=donate)
 
