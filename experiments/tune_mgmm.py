@@ -43,9 +43,8 @@ def parse_variant(spec: str) -> tuple[str, dict]:
 
 def make_config(fields: dict):
     """A `MgmmConfig` with `fields` applied (see the module doc)."""
-    from mgmm_jax.planners import MGMM_SEARCH, MgmmConfig
-
     from mgmm_jax.memory.guide import MapConfig
+    from mgmm_jax.planners import MGMM_SEARCH, MgmmConfig
 
     steer = {k.split(".", 1)[1]: v for k, v in fields.items() if k.startswith("steer.")}
     map_ = {k.split(".", 1)[1]: v for k, v in fields.items() if k.startswith("map.")}

@@ -173,9 +173,6 @@ class Kernel:
     def _cache_size(self) -> int:
         return self.jitted._cache_size()
 
-    def lower(self, *args, **kwargs):
-        return self.jitted.lower(*args, **kwargs)
-
     def _arg(self, i, v):
         """(leaves, signature) of dynamic argument i; None when it holds a tracer."""
         t = type(v)

@@ -422,9 +422,9 @@ def test_cli_unsolved_run_prints_the_goals_and_keeps_the_partial(monkeypatch, tm
 
 @pytest.mark.parametrize("k", [2, 4])
 def test_free_blocks_kernel_matches_the_host_pooling(k):
-    """`_free_blocks` (the reachability test's device pass) = threshold, window, then the
-    host reference `_pool`'s k x k any."""
-    from mgmm_jax.world.reach import _free_blocks, _pool
+    """`_free_blocks` (the reachability test's device pass) = threshold, window, then a
+    k x k any, computed here on the host."""
+    from mgmm_jax.world.reach import _free_blocks
 
     rng = np.random.default_rng(k)
     values = rng.uniform(-1, 1, (64, 128)).astype(np.float32)
@@ -434,4 +434,5 @@ def test_free_blocks_kernel_matches_the_host_pooling(k):
     inside[3:61, 5:120] = True
     got = np.asarray(_free_blocks(values, np.float32(0.3), window, k))
     assert got.shape == (64 // k, 128 // k)
-    assert np.array_equal(got, _pool(free & inside, k))
+    want = (free & inside).reshape(64 // k, k, 128 // k, k).any(axis=(1, 3))
+    assert np.array_equal(got, want)

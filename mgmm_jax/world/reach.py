@@ -30,22 +30,12 @@ from mgmm_jax.world.scene import Scene, points_in_obstacles
 from mgmm_jax.world.sdf import SdfGrid
 
 
-def _pool(mask: np.ndarray, k: int) -> np.ndarray:
-    """bool[ceil(n0/k), ceil(n1/k)]: each k x k block of `mask` holds a True (host
-    reference of `_free_blocks`)."""
-    n0, n1 = mask.shape
-    m = np.zeros((-(-n0 // k) * k, -(-n1 // k) * k), dtype=bool)
-    m[:n0, :n1] = mask
-    rows = np.logical_or.reduce([m[r::k] for r in range(k)])
-    return np.logical_or.reduce([rows[:, c::k] for c in range(k)])
-
-
 @aot.jit(static_argnames=("k",))
 def _free_blocks(values, threshold, window, k: int):
     """bool[H/k, W/k]: the k x k blocks holding a node with value > threshold inside the
     window i32[4] (row0, row1, col0, col1, half-open) of the grid f32[H, W] (H, W multiples
-    of k: SDF grid sides are multiples of 64). One fused pass on the device, ~10x the numpy
-    version's speed, and only the blocks come back to the host."""
+    of k: SDF grid sides are multiples of 64). One fused pass on the device, ~10x the speed
+    of numpy's mask, window and pooling, and only the blocks come back to the host."""
     h, w = values.shape
     rows = jnp.arange(h)[:, None]
     cols = jnp.arange(w)[None, :]
