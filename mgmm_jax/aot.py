@@ -201,23 +201,18 @@ class Kernel:
                 vals[self._index[k]] = v
         except KeyError:
             return self.jitted(*args, **kwargs)  # jax.jit names the unknown argument
+        for i, v in enumerate(vals):
+            if v is _MISSING:
+                vals[i] = self._defaults[i]
+                if vals[i] is inspect.Parameter.empty:
+                    return self.jitted(*args, **kwargs)  # jax.jit names the missing one
         leaves, sig = [], []
         for i in self._dynamic:
-            v = vals[i]
-            if v is _MISSING:
-                v = vals[i] = self._defaults[i]
-                if v is inspect.Parameter.empty:
-                    return self.jitted(*args, **kwargs)  # jax.jit names the missing one
-            got = self._arg(i, v)
+            got = self._arg(i, vals[i])
             if got is None or got[1] is None:  # inside another trace
                 return self.jitted(*args, **kwargs)
             leaves += got[0]
             sig.append(got[1])
-        for i in self._static:
-            if vals[i] is _MISSING:
-                vals[i] = self._defaults[i]
-                if vals[i] is inspect.Parameter.empty:
-                    return self.jitted(*args, **kwargs)
         key = (tuple([vals[i] for i in self._static]), tuple(sig))
         fn = self._table.get(key)
         if fn is None:

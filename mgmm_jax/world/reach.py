@@ -11,7 +11,7 @@ obstacles and stays within `offset` = |rear + w| of the reference point. On the 
 node values are exact distances, such a path keeps to nodes with value > w - h/sqrt(2)
 (1-Lipschitz), 8-connected. If no such node of the start's component lies within
 `offset + h` of a goal square, that goal is unreachable: no planner can reach it. The test
-costs ~2-3 ms on the 1088 x 1088 grid of a 50 m scene (`scipy.ndimage.label` on 4 x 4
+costs ~3 ms on the 1088 x 1088 grid of a 50 m scene (`scipy.ndimage.label` on 4 x 4
 blocks for the car; measured on a loaded 2-core machine, ~16 ms before the blocks, 4-5 ms
 with 2 x 2 blocks).
 """
@@ -54,8 +54,8 @@ def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
     than about 3 k nodes; that band is at least 2 (w - h/sqrt(2)) wide around any obstacle
     (every node within w - h/sqrt(2) of it), so k is the largest power of two (at most 8)
     that this width allows: 4 for the car (a 0.83 m band, 16 nodes), 2 for the snake
-    (0.43 m). On a 1088 x 1088 grid the car's test took 4.9 ms with 2 x 2 blocks, ~2 ms
-    with 4 x 4 (labelling 2.6 -> 0.7 ms)."""
+    (0.43 m). On a 1088 x 1088 grid the car's test took 4.9-6 ms with 2 x 2 blocks on the
+    host, 2.8 ms with 4 x 4 and the device pass (labelling 2.6 -> 0.7 ms)."""
     from scipy import ndimage
 
     values = sdf.values
@@ -64,9 +64,9 @@ def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
     rect = np.asarray(robot.rect, dtype=np.float64)
     w = 0.5 * (rect[3] - rect[2])
     offset = abs(rect[0] + w)
-    threshold = w - h / math.sqrt(2.0) - 1e-4
+    margin = w - h / math.sqrt(2.0)  # a free node's least value (1-Lipschitz grid)
     k = 2
-    while k < 8 and 3 * (2 * k) * h <= 2 * (w - h / math.sqrt(2.0)):
+    while k < 8 and 3 * (2 * k) * h <= 2 * margin:  # the block side the band allows
         k *= 2
     b = np.asarray(scene.bounds, dtype=np.float64)
     ys = origin[1] + h * np.arange(values.shape[0])
@@ -76,7 +76,7 @@ def unreachable_goals(scene: Scene, sdf: SdfGrid, robot: Robot) -> list[int]:
     y1 = int(np.searchsorted(ys, b[3] - w + h, side="right"))
     x0 = int(np.searchsorted(xs, b[0] + w - h, side="left"))
     x1 = int(np.searchsorted(xs, b[2] - w + h, side="right"))
-    blocks = np.asarray(_free_blocks(values, np.float32(threshold),
+    blocks = np.asarray(_free_blocks(values, np.float32(margin - 1e-4),
                                      np.array([y0, y1, x0, x1], np.int32), k))
     labels, _ = ndimage.label(blocks, structure=np.ones((3, 3), dtype=bool))
     start = np.asarray(scene.start[:2], dtype=np.float64)
