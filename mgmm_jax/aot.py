@@ -256,8 +256,12 @@ class Kernel:
         exported = None
         try:
             exported = export.deserialize(bytearray(path.read_bytes()))
-            if [(a.shape, a.dtype) for a in exported.in_avals] != [(a.shape, a.dtype)
-                                                                    for a in structs]:
+            # jax canonicalizes a float64 / int64 numpy argument to 32 bits (x64 off):
+            # compare the dtypes the module was exported with, or every such kernel
+            # would be exported again in every process.
+            canon = jax.dtypes.canonicalize_dtype
+            if [(a.shape, a.dtype) for a in exported.in_avals] != [
+                    (a.shape, canon(a.dtype)) for a in structs]:
                 raise ValueError("its argument shapes are not this call's")
         except FileNotFoundError:
             pass

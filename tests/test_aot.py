@@ -132,6 +132,27 @@ def test_calls_inside_a_trace_and_new_shapes(scene, aot_dir):
     assert len(list(aot_dir.glob(f"*steer_iteration*{aot.SUFFIX}"))) == 2
 
 
+def test_a_float64_argument_reads_back(aot_dir, monkeypatch, caplog):
+    """numpy float64 / int64 arguments are exported as 32-bit ones (x64 off): the file
+    still reads back in a new process, instead of being exported again every time."""
+    @aot.jit
+    def f(x, i):
+        return x * 2 + i
+
+    x, i = np.linspace(0, 1, 5), np.arange(5)  # float64, int64
+    ref = np.asarray(f.jitted(x, i))
+    assert np.array_equal(ref, np.asarray(f(x, i)))
+    _fresh(f)
+
+    def no_export(*a, **k):
+        raise AssertionError("exported again although the file is there")
+
+    monkeypatch.setattr(jax.export, "export", no_export)
+    with caplog.at_level(logging.WARNING, logger="mgmm_jax.aot"):
+        assert np.array_equal(ref, np.asarray(f(x, i)))
+    assert "does not read back" not in caplog.text
+
+
 def test_a_missing_argument_is_jaxs_error(aot_dir):
     @aot.jit(static_argnames=("n",))
     def f(x, y, n: int):
