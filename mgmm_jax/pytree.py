@@ -10,6 +10,8 @@ memory, which does need flax, uses these too, so there is one kind of pytree dat
         name: str = pytree.static()  # part of the tree's structure (hashable), not a leaf
 
     grid.replace(values=...)         # dataclasses.replace
+
+`device(tree)` puts host values on the device without running a kernel.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import numpy as np
 
 
 def static(**kwargs):
@@ -43,3 +46,19 @@ def dataclass(cls):
 
     cls.replace = replace
     return cls
+
+
+def device(tree, dtype=None):
+    """Every leaf of `tree` as a device array (of `dtype`, or its own dtype as jax keeps
+    it: float64 -> float32 with x64 off), copied with `jax.device_put`.
+
+    `jnp.asarray` of a host array binds a primitive that is compiled once per shape and
+    dtype in each process: 2-5 ms each, 46-52 ms for the car's 11 leaves in a fresh
+    process against 2 ms here (warm, both about 0.6-0.9 ms for the 11)."""
+    canon = jax.dtypes.canonicalize_dtype
+
+    def put(x):
+        x = np.asarray(x, dtype)
+        return jax.device_put(x.astype(canon(x.dtype), copy=False))
+
+    return jax.tree_util.tree_map(put, tree)

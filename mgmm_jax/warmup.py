@@ -137,9 +137,9 @@ def _edge_point_counts() -> list[int]:
 
 def _warm_steering(sdf, robot, scene, planner: str) -> None:
     """Call `steer_iteration` once at `planner`'s batch, steps and steering config."""
-    import jax.numpy as jnp
     import numpy as np
 
+    from mgmm_jax import pytree
     from mgmm_jax.planners import planner_config
     from mgmm_jax.planning.extend import device_key
     from mgmm_jax.planning.steer import pad_goals, steer_iteration
@@ -150,7 +150,7 @@ def _warm_steering(sdf, robot, scene, planner: str) -> None:
     states = np.repeat(robot.start_state(scene.start).astype(np.float32)[None], b, axis=0)
     steer_iteration(sdf, robot.to_device(), states, states[:, :2] + np.float32(1.0),
                     device_key(0), np.uint32(0), search.steer, search.max_steps,
-                    jnp.asarray(pad_goals(scene.goals)), np.zeros(b, np.float32))
+                    pytree.device(pad_goals(scene.goals)), np.zeros(b, np.float32))
 
 
 def warm_scene_for(memory):

@@ -100,3 +100,33 @@ def test_planning_loads_neither_matplotlib_nor_a_picture_library():
     got = _run(_loaded("sol = mg.plan(mg.load_scene('mgmm_jax/data/examples/random-4-000.json'),"
                        " 'car', 'dromos', 0, 30.0)"))
     assert "jax" in got and "matplotlib" not in got
+
+
+def test_host_values_reach_the_device_without_a_kernel():
+    """`pytree.device` (the robot's, the SDF grid's, the search's device values) compiles
+    nothing, where `jnp.asarray` of a host array compiles a conversion per shape and dtype in
+    every fresh process (46-52 ms of a cold plan for the car's 11 leaves)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import mgmm_jax as mg
+    from mgmm_jax import pytree
+    from mgmm_jax.warmup import compile_log
+
+    x = np.linspace(0.0, 1.0, 37)  # float64, a shape no other test uses
+    with compile_log() as clog:
+        got = pytree.device(x)
+    assert not clog.compiles
+    assert got.dtype == np.float32 and np.array_equal(np.asarray(got), x.astype(np.float32))
+    with compile_log() as clog:
+        jnp.asarray(np.linspace(0.0, 1.0, 41))
+    assert clog.compiles  # what the helper avoids (it would pass for nothing otherwise)
+    robot = mg.make_robot("snake")
+    with compile_log() as clog:
+        dev = robot.to_device()
+    assert not clog.compiles
+    for a, b in zip(jax.tree_util.tree_leaves(robot), jax.tree_util.tree_leaves(dev)):
+        assert b.dtype == (np.float32 if a.dtype == np.float64 else a.dtype)
+        assert np.array_equal(np.asarray(b), np.asarray(a, b.dtype))
+

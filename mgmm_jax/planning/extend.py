@@ -14,9 +14,9 @@ import dataclasses
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from mgmm_jax import pytree
 from mgmm_jax.planning.solution import goal_mask
 from mgmm_jax.planning.steer import SteerConfig, pad_goals, steer_iteration
 from mgmm_jax.planning.tree import MotionTree
@@ -57,7 +57,7 @@ def stream_rng(seed: int, name: str) -> np.random.Generator:
 def device_key(seed: int) -> jax.Array:
     """u32[2]: the steering kernel's PRNG key for `seed` (a raw threefry key, as
     `jax.random.PRNGKey` makes), from the seed's "device" stream."""
-    return jnp.asarray(seed_streams(seed)["device"].generate_state(2, np.uint32))
+    return pytree.device(seed_streams(seed)["device"].generate_state(2, np.uint32))
 
 
 @dataclasses.dataclass
@@ -81,7 +81,7 @@ class SearchSetup:
         start_state = np.asarray(start_state, dtype=np.float32)
         tree = MotionTree(start_state, goal_mask(scene, start_state), capacity=8192)
         return cls(stream_rng(seed, stream), device_key(seed), robot.to_device(),
-                   jnp.asarray(pad_goals(scene.goals)), (1 << scene.n_goals) - 1, tree)
+                   pytree.device(pad_goals(scene.goals)), (1 << scene.n_goals) - 1, tree)
 
 
 def extend_tree(tree: MotionTree, sdf: SdfGrid, robot: Robot, parents, targets, key,

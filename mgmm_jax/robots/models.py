@@ -76,7 +76,7 @@ class Robot:
     def to_device(self) -> Robot:
         """The same robot with device (float32) leaves: pass this to jitted kernels in a
         hot loop so the leaves are not converted on every call."""
-        return jax.tree_util.tree_map(jnp.asarray, self)
+        return pytree.device(self)
 
     def start_state(self, state5) -> np.ndarray:
         """Expand a scene start state to this robot's full state (trailers default to theta).

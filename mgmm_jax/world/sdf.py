@@ -297,7 +297,7 @@ def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> jax.A
             gy = origin[1] + cell * np.arange(h)
             e = np.clip(np.hypot(gx[None, :] - cx, gy[:, None] - cy) - r, -BAND, BAND)
             np.minimum(signed, e, out=signed)
-        signed = jnp.asarray(signed.astype(np.float32))
+        signed = pytree.device(signed, np.float32)
     return signed
 
 
@@ -306,13 +306,9 @@ def build_sdf(scene: Scene, cell: float = DEFAULT_CELL) -> SdfGrid:
     origin, shape = grid_geometry(scene.bounds, cell)
     # Wait for the kernels: the grid's time is the SDF stage's, not its first reader's.
     values = distance_grid(scene, origin, cell, shape).block_until_ready()
-    return SdfGrid(
-        values=values,
-        origin=jnp.asarray(origin, dtype=jnp.float32),
-        cell=jnp.asarray(cell, dtype=jnp.float32),
-        error=jnp.asarray(grid_error(cell), dtype=jnp.float32),
-        bounds=jnp.asarray(scene.bounds, dtype=jnp.float32),
-    )
+    origin, cell_, error, bounds = pytree.device(
+        (origin, cell, grid_error(cell), scene.bounds), np.float32)
+    return SdfGrid(values=values, origin=origin, cell=cell_, error=error, bounds=bounds)
 
 
 _SDF_CACHE: weakref.WeakKeyDictionary[Scene, dict] = weakref.WeakKeyDictionary()
