@@ -58,6 +58,8 @@ def device(tree, dtype=None):
     canon = jax.dtypes.canonicalize_dtype
 
     def put(x):
+        if isinstance(x, jax.Array) and (dtype is None or x.dtype == dtype):
+            return x  # on the device already
         x = np.asarray(x, dtype)
         return jax.device_put(x.astype(canon(x.dtype), copy=False))
 
