@@ -170,8 +170,8 @@ def test_switched_off_by_the_environment(tmp_path, monkeypatch):
 
 @pytest.mark.slow
 def test_a_second_cold_command_reads_every_kernel(tmp_path):
-    """Two fresh `python -m mgmm_jax.plan` runs on one cache: the second exports nothing,
-    compiles nothing (every kernel from the persistent cache) and writes the same
+    """Two fresh `python -m mgmm_jax.plan` runs on one cache: the second exports nothing
+    (writes no file again), compiles nothing (every kernel from the persistent cache) and writes the same
     trajectory."""
     env = {**os.environ, "MGMM_JAX_CACHE": str(tmp_path / "jax"), "MGMM_JAX_AOT": "1"}
     outs = []
@@ -183,9 +183,10 @@ def test_a_second_cold_command_reads_every_kernel(tmp_path):
         assert run.returncode == 0, run.stderr[-3000:]
         sol = json.loads(out.read_text())
         traj = {k: sol[k] for k in ("states", "controls", "dt", "goal_order", "length")}
-        outs.append((traj, sorted(p.name for p in
-                                             (tmp_path / "jax-aot").glob(f"*{aot.SUFFIX}")),
-                     run.stderr))
+        # Name -> mtime: a file exported again in the second run is written again.
+        outs.append((traj, {p.name: p.stat().st_mtime_ns for p in
+                            (tmp_path / "jax-aot").glob(f"*{aot.SUFFIX}")}, run.stderr))
     assert outs[0][1] and outs[0][1] == outs[1][1]
+    assert "does not read back" not in outs[1][2], outs[1][2][-2000:]
     assert outs[0][0] == outs[1][0]
     assert "0 misses" in outs[1][2], outs[1][2][-2000:]
