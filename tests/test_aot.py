@@ -171,8 +171,8 @@ def test_switched_off_by_the_environment(tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_a_second_cold_command_reads_every_kernel(tmp_path):
     """Two fresh `python -m mgmm_jax.plan` runs on one cache: the second exports nothing
-    (writes no file again), compiles nothing (every kernel from the persistent cache) and writes the same
-    trajectory."""
+    (writes no file again), compiles nothing (every kernel from the persistent cache) and
+    writes the same trajectory."""
     env = {**os.environ, "MGMM_JAX_CACHE": str(tmp_path / "jax"), "MGMM_JAX_AOT": "1"}
     outs = []
     for i in range(2):
