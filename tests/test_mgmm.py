@@ -383,8 +383,11 @@ def test_overlapping_paths_are_sampled_once():
     _, all_tried = _sample_around(sdf, robot, [line] * 300, np.random.default_rng(0),
                                   dataclasses.replace(cfg, dedupe=0.0))
     assert all_tried == 300 * one
-    _, few = _sample_around(sdf, robot, [line] * 150, np.random.default_rng(0), cfg)
-    assert few == 150 * one  # at or below dedupe_paths: no dedupe
+    n = cfg.dedupe_paths
+    _, few = _sample_around(sdf, robot, [line] * n, np.random.default_rng(0), cfg)
+    assert few == n * one  # at or below dedupe_paths: no dedupe
+    _, over = _sample_around(sdf, robot, [line] * (n + 1), np.random.default_rng(0), cfg)
+    assert over == one
 
 
 def test_map_samples_are_the_first_valid_tries_in_draw_order():

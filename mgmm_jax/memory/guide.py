@@ -105,12 +105,18 @@ class MapConfig:
         dedupe: m; sample around one path point per square of this side (the first
             path's), not around every path's own points (0: every point): where paths
             overlap, the same positions would be tried again and thinned away (`thin`).
-            Only for maps of more than `dedupe_paths` paths (16-point scenes: 480).
+            Only for maps of more than `dedupe_paths` paths (9-point scenes: 144,
+            16-point: 480; 4-point: 45).
             Generated scenes (seeds 5000-5013): storage-16 map 0.054 -> 0.028 s, wall
             0.78 -> 0.70x DROMOS; curve-16 0.041 -> 0.025 s, 0.76 -> 0.69x; at 4 points
             (60 paths) it saved 2 ms and its thinner map lost random-4-gen-5001 (a map
             connected through a gap the car cannot drive, where the full one was cut and
-            filled), hence the threshold.
+            filled), hence the threshold. It was 200 (16 points only) until the 9-point
+            cells were measured: published 0-59 of the four 9-point cells, both settings
+            in turn in one process (`experiments/tune_mgmm.py --variant
+            dd100=map.dedupe_paths:100`), median wall 0.939x (geometric mean; random 1.01,
+            curve 0.87, maze 0.95, storage 0.94), the same runs solved (237 of 240),
+            median lengths 1.00-1.02x.
         fill: where the map around the retrieved paths does not connect a pair the tours
             need, this many uniform samples (`planning.roadmap.sample_states`, as DROMOS
             samples) join it before a stand-in path is used (0: never). The retrieved
@@ -136,7 +142,7 @@ class MapConfig:
     stand_in_step: float = 1.0
     fill: int = 1000
     dedupe: float = 1.0
-    dedupe_paths: int = 200
+    dedupe_paths: int = 100
 
 
 @dataclasses.dataclass

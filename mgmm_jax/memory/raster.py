@@ -20,6 +20,7 @@ Shapes are padded to buckets (obstacles to a power of two >= 64, points to a pow
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -200,20 +201,32 @@ def _samples(polys, fixed, h: float) -> tuple[np.ndarray, np.ndarray]:
             np.repeat(np.arange(len(polys)), [len(x) for x in out]))
 
 
-def _wall_keys(scene: Scene) -> set:
+def _wall_keys(scene: Scene) -> frozenset:
     """Rounded bounding boxes of the family's fixed walls (empty if none or unknown)."""
-    if scene.family not in ("maze", "storage"):
-        return set()
+    grid = math.isqrt(scene.n_goals + 1)
+    if (scene.family not in ("maze", "storage") or grid * grid != scene.n_goals + 1
+            or grid not in (2, 3, 4)):
+        return frozenset()
+    return _family_wall_keys(scene.family, grid)
+
+
+@functools.lru_cache(maxsize=16)
+def _family_wall_keys(family: str, grid: int) -> frozenset:
+    """`_box_keys` of a family's fixed walls (the same for every scene of a cell)."""
     from mgmm_jax.world.families import make_family
 
-    grid = math.isqrt(scene.n_goals + 1)
-    if grid * grid != scene.n_goals + 1 or grid not in (2, 3, 4):
-        return set()
-    return {_box_key(w) for w in make_family(scene.family).walls(grid)}
+    return frozenset(_box_keys(make_family(family).walls(grid)))
 
 
-def _box_key(poly: np.ndarray) -> tuple:
-    return tuple(np.round(np.concatenate([poly.min(0), poly.max(0)]), 2).tolist()) + (len(poly),)
+def _box_keys(polys) -> list[tuple]:
+    """Per polygon: its bounding box rounded to 1 cm and its vertex count (a wall's key)."""
+    if not len(polys):
+        return []
+    a, _, sizes = edge_arrays(polys)
+    first = np.cumsum(sizes) - sizes
+    box = np.round(np.concatenate([np.minimum.reduceat(a, first, axis=0),
+                                   np.maximum.reduceat(a, first, axis=0)], axis=1), 2)
+    return [(*row, n) for row, n in zip(box.tolist(), sizes.tolist())]
 
 
 def scene_geometry(scene: Scene, cfg: RasterConfig = RasterConfig(),
@@ -228,14 +241,17 @@ def scene_geometry(scene: Scene, cfg: RasterConfig = RasterConfig(),
     """
     polys = obstacle_polygons(scene)
     walls = _wall_keys(scene)
-    center, radius, movable, big = [], [], [], []
-    for p in polys:
-        c = 0.5 * (p.min(axis=0) + p.max(axis=0))
-        center.append(c)
-        r = float(np.linalg.norm(p - c, axis=1).max())
-        radius.append(r)
-        movable.append(0.0 if _box_key(p) in walls else 1.0)
-        big.append(1.0 if r > BIG_RADIUS else 0.0)
+    # Per obstacle, all at once: bounding-box centre, bounding radius, fixed wall or not.
+    center, radius = np.zeros((0, 2)), np.zeros(0)
+    if polys:
+        a, _, sizes = edge_arrays(polys)
+        first = np.cumsum(sizes) - sizes
+        center = 0.5 * (np.minimum.reduceat(a, first, axis=0)
+                        + np.maximum.reduceat(a, first, axis=0))
+        radius = np.maximum.reduceat(
+            np.linalg.norm(a - np.repeat(center, sizes, axis=0), axis=1), first)
+    movable = np.array([0.0 if k in walls else 1.0 for k in _box_keys(polys)])
+    big = (radius > BIG_RADIUS).astype(np.float64)
     samples, sample_owner = _samples(polys, [m == 0.0 for m in movable], cfg.spacing)
     n = len(samples)
     o = len(polys)
