@@ -146,3 +146,18 @@ def test_a_stalled_search_switches_to_its_fallback_guide(example_scenes):
                            SearchConfig(rescue_after=10, fallback_after=1),
                            deadline=time.perf_counter() + 1.0)
     assert stuck.switched_at == -1
+
+
+def test_a_rescue_serves_the_record_front_when_asked():
+    """`SearchConfig.rescue_record`: the rescue's group is the heaviest of those with the
+    fewest goals left, not the heaviest overall (a lesser front with a short tour left
+    outweighs the record one by its cost)."""
+    from mgmm_jax.planning.search import _rescue_group
+
+    # Goals left per group: 3, 1, 2, 1; the first (3 left, cheap tour) is the heaviest.
+    log_weight = np.array([5.0, 1.0, 4.0, 2.0])
+    unreached = np.array([0b0111, 0b0100, 0b0011, 0b1000])
+    assert _rescue_group(log_weight, unreached, record=False) == 0
+    assert _rescue_group(log_weight, unreached, record=True) == 3  # 1 left, the heavier
+    # A single record group wins whatever its weight.
+    assert _rescue_group(np.array([9.0, -50.0]), np.array([0b11, 0b01]), record=True) == 1

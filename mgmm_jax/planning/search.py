@@ -141,6 +141,17 @@ class SearchConfig:
             ~ U(rescue_reach) m down their lattice path, in the lattice's direction with
             probability `rescue_follow_sign`. It ends when the goal set gets its goal or
             more goals are reached anywhere; a new stall starts a new one.
+        rescue_record: every `rescue_record`-th rescue since a node last reached more
+            goals (0: none; 1: every one) serves the goal set of the heaviest group among
+            those whose nodes have reached the most goals (the record front), not the
+            heaviest group overall. A group's weight halves with each goal it still lacks
+            but also falls with its tour cost, so a group one goal behind with a short
+            tour left can outweigh the record front stuck before a far door: then every
+            rescue goes to a lesser front, and the record one is never rescued. Off: on
+            published storage-4 0-99 x seeds 0-2 (MGMM, car; `rescue_record` 1 / 2 against
+            0) it solved 286 / 290 of 300 against 293, though at 1 it solved the three
+            held-out failures of the README's benchmark (storage-4-193, storage-16-161 and
+            -181) in all three seeds.
         rescue_window: the largest side (m) of a lattice window; rescue_margin (m) around
             the nodes (and the goal, when it is within rescue_goal_radius m).
         track: tour rollouts before the first iteration (0: none; a guide without
@@ -197,6 +208,7 @@ class SearchConfig:
     track_turns: tuple = (0.0,)
     track_pursuit: bool = True
     fallback_after: int = 0
+    rescue_record: int = 0
 
 
 @dataclasses.dataclass
@@ -477,6 +489,16 @@ def _maybe_rescue(s: _State, ids: np.ndarray) -> None:
             s.rescue.add(s.tree, new_ids)
 
 
+def _rescue_group(log_weight: np.ndarray, unreached: np.ndarray, record: bool) -> int:
+    """The group whose goal set and next goal a rescue serves: the heaviest group, or
+    (`record`) the heaviest of those whose nodes have reached the most goals."""
+    if not record:
+        return int(np.argmax(log_weight))
+    left = np.bitwise_count(unreached)
+    cand = np.flatnonzero(left == left.min())
+    return int(cand[np.argmax(log_weight[cand])])
+
+
 def _start_rescue(s: _State) -> _Rescue | None:
     """The rescue for the heaviest group's goal set and next goal (None when its guide
     sees no next goal). The window goes where that goal set's nodes came closest to the
@@ -485,7 +507,10 @@ def _start_rescue(s: _State) -> _Rescue | None:
     groups, guide, tree, cfg, scene = s.groups, s.guide, s.tree, s.cfg, s.scene
     full = s.setup.full
     n = len(groups)
-    top = int(np.argmax(groups.log_weight[:n]))
+    # The rescue about to start is the k-th since a node last reached more goals.
+    k = s.rescues - s.rescues_at_gain + 1
+    record = cfg.rescue_record > 0 and k % cfg.rescue_record == 0
+    top = _rescue_group(groups.log_weight[:n], groups.unreached[:n], record)
     goal, unreached = int(groups.first_goal[top]), int(groups.unreached[top])
     if goal < 0:
         return None
