@@ -216,9 +216,9 @@ def edge_arrays(polys) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def polygons_self_intersect(polys) -> np.ndarray:
     """bool[len(polys)]: `polygon_self_intersects` of each polygon, all edges at once.
 
-    Only edge pairs whose bounding boxes touch can meet, so a sweep over the edges sorted by
-    their left end finds those pairs (a few per edge: published polygons have up to ~200
-    short edges), and the exact test runs on them alone.
+    Only edge pairs of one polygon whose bounding boxes touch can meet, so a sweep over each
+    polygon's edges sorted by their left end finds those pairs (a few per edge: published
+    polygons have up to ~200 short edges), and the exact test runs on them alone.
     """
     hit = np.zeros(len(polys), dtype=bool)
     if not len(polys):
@@ -227,9 +227,17 @@ def polygons_self_intersect(polys) -> np.ndarray:
     owner = np.repeat(np.arange(len(polys)), sizes)
     local = np.arange(len(a)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
     lo, hi = np.minimum(a, b), np.maximum(a, b)
-    order = np.argsort(lo[:, 0], kind="stable")
+    # One sweep for all polygons, each in its own stretch of the line: the key of an edge
+    # end is its polygon's index times a span wider than every polygon, plus its x, so no
+    # edge pairs with another polygon's (a long wall's edges would pair with every edge
+    # under them; published scenes: ~4x the candidates, all thrown away).
+    x0 = float(lo[:, 0].min())
+    span = 2.0 * (float(hi[:, 0].max()) - x0) + 1.0
+    klo = owner * span + (lo[:, 0] - x0)
+    khi = owner * span + (hi[:, 0] - x0)
+    order = np.argsort(klo, kind="stable")
     # Sorted position s pairs with every later position whose left end is <= s's right end.
-    last = np.searchsorted(lo[order, 0], hi[order, 0], side="right")
+    last = np.searchsorted(klo[order], khi[order], side="right")
     count = np.maximum(last - np.arange(len(a)) - 1, 0)
     s = np.repeat(np.arange(len(a)), count)
     t = s + 1 + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
