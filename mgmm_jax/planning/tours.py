@@ -34,6 +34,7 @@ int bitmasks (bit ``g`` set = goal ``g`` in the set).
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -53,6 +54,35 @@ EXACT_MAX_GOALS = 16
 # Hard cap on the exact table: 2**20 * 20 float64 is 168 MB and a ~2.4 s build;
 # beyond it memory and time become unreasonable for a per-problem precomputation.
 MAX_TABLE_GOALS = 20
+
+
+def _dp_step_iter(g: int):
+    """The Held-Karp steps of `TourTable.build` for g goals, in order: (j, sets, prev) with
+    `sets` the subsets of one popcount layer that hold goal j and `prev` = sets - j.
+    Layers go by size, so every `prev` is final before it is read."""
+    n = 1 << g
+    masks = np.arange(n, dtype=np.int64)
+    # Summed bit by bit: a [2**G, G] bit matrix would be 168 MB at G = 20.
+    popcount = np.zeros(n, dtype=np.int64)
+    for j in range(g):
+        popcount += (masks >> j) & 1
+    order = np.argsort(popcount, kind="stable")
+    layer_starts = np.searchsorted(popcount[order], np.arange(g + 2))
+    for size in range(2, g + 1):
+        layer = order[layer_starts[size] : layer_starts[size + 1]]
+        for j in range(g):
+            sets = layer[(layer >> j) & 1 == 1]
+            yield j, sets, sets ^ (1 << j)
+
+
+# The steps depend on G alone: kept for the goal counts of the published cells and below
+# (16 goals: 2 x 16 x 2**15 indices, 8 MB), they take 37 -> 25 ms off a 15-goal table.
+_CACHED_STEPS_GOALS = 16
+
+
+@functools.lru_cache(maxsize=4)
+def _dp_steps(g: int) -> tuple:
+    return tuple(_dp_step_iter(g))
 
 
 def _check_goal_dist(goal_dist: np.ndarray) -> np.ndarray:
@@ -226,22 +256,13 @@ class TourTable:
             return cls(d, best, succ)
         goal_ids = np.arange(g)
         best[1 << goal_ids, goal_ids] = 0.0
-
-        masks = np.arange(n, dtype=np.int64)
-        # Summed bit by bit: a [2**G, G] bit matrix would be 168 MB at G = 20.
-        popcount = np.zeros(n, dtype=np.int64)
-        for j in range(g):
-            popcount += (masks >> j) & 1
-        order = np.argsort(popcount, kind="stable")
-        layer_starts = np.searchsorted(popcount[order], np.arange(g + 2))
-        for size in range(2, g + 1):
-            layer = order[layer_starts[size] : layer_starts[size + 1]]
-            for j in range(g):
-                sets = layer[(layer >> j) & 1 == 1]
-                vals = best[sets ^ (1 << j)] + d[j]  # [n_sets, G]
-                k = np.argmin(vals, axis=1)
-                best[sets, j] = vals[np.arange(sets.size), k]
-                succ[sets, j] = k
+        rows = np.arange(n >> 1)
+        for j, sets, prev in (_dp_steps(g) if g <= _CACHED_STEPS_GOALS else _dp_step_iter(g)):
+            vals = np.take(best, prev, axis=0)  # [n_sets, G]; np.take: ~1.3x fancy indexing
+            vals += d[j]
+            k = np.argmin(vals, axis=1)
+            best[sets, j] = vals[rows[: sets.size], k]
+            succ[sets, j] = k
         return cls(d, best, succ)
 
     def cost(self, start_costs: np.ndarray, unreached_mask: int) -> float:
