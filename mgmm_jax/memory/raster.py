@@ -136,12 +136,18 @@ def sample_polygons(polys, h: float) -> tuple[np.ndarray, np.ndarray]:
     j1 = np.minimum(np.floor(qhi[:, 0] / h - 0.5).astype(np.int64), npix - 1)
     rows = np.where(j1 >= j0, np.maximum(i1 - i0 + 1, 0), 0)
 
-    # Every (grid row, edge) of each polygon: where the edge crosses the row.
-    pairs = rows * sizes
-    k = np.repeat(np.arange(len(polys)), pairs)
-    l = np.arange(pairs.sum()) - np.repeat(np.cumsum(pairs) - pairs, pairs)
-    row = i0[k] + l // sizes[k]
-    e = first[k] + l % sizes[k]
+    # Every (grid row, edge) of each polygon where the edge crosses the row: per edge, only
+    # the rows its y range spans (one row either side for rounding), tested exactly
+    # (`(ay > yc) != (by > yc)`, half-open) and kept within the polygon's rows. Per row
+    # and edge of the polygon was ~4x the work (published polygons: up to ~200 edges).
+    ey0, ey1 = np.minimum(q[:, 1], qb[:, 1]), np.maximum(q[:, 1], qb[:, 1])
+    r0 = np.maximum(np.ceil(ey0 / h - 0.5).astype(np.int64) - 1, i0[poly_of])
+    r1 = np.minimum(np.ceil(ey1 / h - 0.5).astype(np.int64), i1[poly_of])
+    live = rows[poly_of] > 0
+    n = np.where(live, np.maximum(r1 - r0 + 1, 0), 0)
+    e = np.repeat(np.arange(len(a)), n)
+    row = r0[e] + np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+    k = poly_of[e]
     yc = (row + 0.5) * h
     ay, by = q[e, 1], qb[e, 1]
     cross = (ay > yc) != (by > yc)
@@ -149,8 +155,8 @@ def sample_polygons(polys, h: float) -> tuple[np.ndarray, np.ndarray]:
     with np.errstate(divide="ignore", invalid="ignore"):
         x = q[e, 0] + (yc - q[e, 1]) * (qb[e, 0] - q[e, 0]) / (qb[e, 1] - q[e, 1])
     # Sorted along each (polygon, row), consecutive crossings bound the inside spans (a
-    # closed polygon crosses a row an even number of times).
-    order = np.lexsort((x, row, k))
+    # closed polygon crosses a row an even number of times); equal x in edge order.
+    order = np.lexsort((e, x, row, k))
     k, row, x = k[order], row[order], x[order]
     k, row, xs, xe = k[0::2], row[0::2], x[0::2], x[1::2]
     # Candidate columns with a margin of one, then the exact test xs <= centre < xe.
