@@ -174,8 +174,9 @@ def _tile_sq_distances(offset, seg_d, tile_id, acc, cell):
 
 
 def _crossings(scene: Scene, origin, cell: float, shape):
-    """The scanline crossings of all polygon edges: (flat index row * (W + 1) + column
-    i64[N], sign +1 / -1 f32[N]).
+    """The scanline crossings of all polygon edges: (flat index row * W + column i64[N],
+    sign +1 / -1 f32[N]); a crossing right of a row's last node is left out (it toggles
+    no node), one left of its first counts at column 0.
 
     Every polygon is taken counter-clockwise, so along a grid row the signed edge crossings
     (+1 down, -1 up) sum, left to right, to the number of polygons containing the node;
@@ -201,15 +202,17 @@ def _crossings(scene: Scene, origin, cell: float, shape):
     ya, yb = a[edge, 1], b[edge, 1]
     xc = a[edge, 0] + (yr - ya) * (b[edge, 0] - a[edge, 0]) / (yb - ya)
     col = np.clip(np.ceil((xc - origin[0]) / cell).astype(np.int64), 0, w)
-    return row * (w + 1) + col, np.where(yb < ya, 1.0, -1.0).astype(np.float32)
+    sign = np.where(yb < ya, 1.0, -1.0).astype(np.float32)
+    inside = col < w
+    return (row * w + col)[inside], sign[inside]
 
 
 def _inside_polygons(scene: Scene, origin, cell: float, shape) -> np.ndarray:
     """bool[H,W]: node inside some polygon (the host reference of `_finish`'s sign)."""
     h, w = shape
     idx, sign = _crossings(scene, origin, cell, shape)
-    toggles = np.bincount(idx, weights=sign, minlength=h * (w + 1))
-    return np.cumsum(toggles.reshape(h, w + 1)[:, :w], axis=1) > 0.5
+    toggles = np.bincount(idx, weights=sign, minlength=h * w)
+    return np.cumsum(toggles.reshape(h, w), axis=1) > 0.5
 
 
 @aot.jit(static_argnums=0)
@@ -219,9 +222,9 @@ def _full_acc(rows):
     return jnp.full((rows, _TILE * _TILE), BAND * BAND, dtype=jnp.float32)
 
 
-@aot.jit(static_argnums=0)
-def _zero_toggles(n):
-    return jnp.zeros(n, jnp.float32)
+@aot.jit(static_argnums=(0, 1))
+def _zero_toggles(h, w):
+    return jnp.zeros((h, w), jnp.float32)
 
 
 CROSS_CHUNK = 32768  # scanline crossings per scatter call: one compiled shape
@@ -229,11 +232,16 @@ CROSS_CHUNK = 32768  # scanline crossings per scatter call: one compiled shape
 
 @aot.jit(donate_argnums=(0,))
 def _add_crossings(toggles, idx, sign):
-    """Scatter-add one chunk of crossings (padding: the last, unused bin) in place."""
-    return toggles.at[idx].add(sign)
+    """Scatter-add one chunk of crossings into f32[H,W] in place (padding: an index past
+    the end, dropped)."""
+    flat = toggles.reshape(-1).at[idx].add(sign, mode="drop")
+    return flat.reshape(toggles.shape)
 
 
-@aot.jit(static_argnames=("shape",))
+# `toggles` is donated: the grid is written into its buffer. A grid in fresh memory cost
+# ~3 ms more (the previous scene's grid is still alive while the next one is built, and
+# first-touch page faults on this VM cost ~0.7 ms per MB).
+@aot.jit(static_argnames=("shape",), donate_argnums=(1,))
 def _finish(acc, toggles, shape):
     """f32[H,W] signed distance from the per-tile squared distances and the crossings."""
     h, w = shape
@@ -244,7 +252,7 @@ def _finish(acc, toggles, shape):
     # row, taken as two matrix products: within each 8-node piece of a row, then over the
     # pieces (1.8 ms for 1088 x 1088 on this CPU; associative_scan 4.4, cumsum 12). Small
     # integers: exact in float32.
-    pieces = toggles[: h * (w + 1)].reshape(h, w + 1)[:, :w].reshape(h, tx, _TILE)
+    pieces = toggles.reshape(h, tx, _TILE)
     hi = jax.lax.Precision.HIGHEST
     inner = jnp.matmul(pieces, jnp.triu(jnp.ones((_TILE, _TILE), jnp.float32)), precision=hi)
     before = jnp.matmul(inner[:, :, -1], jnp.triu(jnp.ones((tx, tx), jnp.float32), 1),
@@ -281,11 +289,11 @@ def distance_grid(scene: Scene, origin: np.ndarray, cell: float, shape) -> jax.A
     # The sign: scanline crossings scattered on the device, in chunks of one size too.
     idx, sign = _crossings(scene, origin, cell, shape)
     m = max(-(-len(idx) // CROSS_CHUNK), 1) * CROSS_CHUNK
-    idx_p = np.full(m, h * (w + 1), dtype=np.int32)
+    idx_p = np.full(m, h * w, dtype=np.int32)
     idx_p[: len(idx)] = idx
     sign_p = np.zeros(m, dtype=np.float32)
     sign_p[: len(sign)] = sign
-    toggles = _zero_toggles(h * (w + 1) + 1)
+    toggles = _zero_toggles(h, w)
     for a in range(0, m, CROSS_CHUNK):
         b = a + CROSS_CHUNK
         toggles = _add_crossings(toggles, idx_p[a:b], sign_p[a:b])
