@@ -238,9 +238,12 @@ def _add_crossings(toggles, idx, sign):
     return flat.reshape(toggles.shape)
 
 
-# `toggles` is donated: the grid is written into its buffer. A grid in fresh memory cost
-# ~3 ms more (the previous scene's grid is still alive while the next one is built, and
-# first-touch page faults on this VM cost ~0.7 ms per MB).
+# `toggles` is donated: the grid is written into its buffer, not into fresh memory (the
+# previous scene's grid is still alive while the next one is built, and first-touch page
+# faults cost this VM ~0.7 ms per MB). In `python -m mgmm_jax.bench` (published 100-149 of
+# six cells, the commits before and after side by side, one core each, then swapped): the
+# SDF stage 0.2-0.8 ms less per cell (10.2-11.3 -> 9.4-10.8 ms); in a loop that kept every
+# scene's grid alive, 2.7 against 5.4-6.4 ms for this kernel.
 @aot.jit(static_argnames=("shape",), donate_argnums=(1,))
 def _finish(acc, toggles, shape):
     """f32[H,W] signed distance from the per-tile squared distances and the crossings."""
