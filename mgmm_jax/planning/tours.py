@@ -76,13 +76,17 @@ def _dp_step_iter(g: int):
 
 
 # The steps depend on G alone: kept for the goal counts of the published cells and below
-# (16 goals: 2 x 16 x 2**15 indices, 8 MB), they take 37 -> 25 ms off a 15-goal table.
+# (16 goals: 2 x 16 x 2**15 indices, 8 MB), they take a 15-goal table from 36 to 26 ms.
 _CACHED_STEPS_GOALS = 16
 
 
 @functools.lru_cache(maxsize=4)
 def _dp_steps(g: int) -> tuple:
-    return tuple(_dp_step_iter(g))
+    """`_dp_step_iter(g)` kept (read-only arrays: every table of g goals shares them)."""
+    steps = tuple(_dp_step_iter(g))
+    for _, sets, prev in steps:
+        sets.flags.writeable = prev.flags.writeable = False
+    return steps
 
 
 def _check_goal_dist(goal_dist: np.ndarray) -> np.ndarray:
