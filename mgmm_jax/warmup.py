@@ -153,6 +153,16 @@ def _warm_steering(sdf, robot, scene, planner: str) -> None:
                     pytree.device(pad_goals(scene.goals)), np.zeros(b, np.float32))
 
 
+def _small_roadmap(planner: str):
+    """`planner`'s default config with a 500-vertex roadmap for the warm-up plan: the same
+    kernel shapes (sampling in fixed batches, every edge-check bucket is warmed above), a
+    fraction of the roadmap's time."""
+    from mgmm_jax.planners import planner_config
+
+    config = planner_config(planner)
+    return replace(config, roadmap=replace(config.roadmap, samples=500))
+
+
 def warm_scene_for(memory):
     """A scene of `memory`'s cell that no benchmark plans (a generated environment of a far
     seed), for compiling the memory's retrieval at its shapes."""
@@ -223,7 +233,7 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None,
                 # One goal reaches every kernel shape of the classical planners (goals are
                 # padded to a fixed count, the tour is host code) in a fraction of the time.
                 plan(replace(scene, goals=scene.goals[:1]), robot, name, seed=0,
-                     time_limit=30.0)
+                     time_limit=30.0, config=_small_roadmap(name))
                 continue
             from mgmm_jax.errors import MgmmError
 
