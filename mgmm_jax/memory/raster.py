@@ -224,14 +224,21 @@ def _family_wall_keys(family: str, grid: int) -> frozenset:
     return frozenset(_box_keys(make_family(family).walls(grid)))
 
 
-def _box_keys(polys) -> list[tuple]:
-    """Per polygon: its bounding box rounded to 1 cm and its vertex count (a wall's key)."""
-    if not len(polys):
-        return []
+def _boxes(polys):
+    """Every polygon's vertices f64[V,2], vertex counts int[P] and bounding box corners
+    (lo, hi f64[P,2]), all polygons at once (polys not empty)."""
     a, _, sizes = edge_arrays(polys)
     first = np.cumsum(sizes) - sizes
-    box = np.round(np.concatenate([np.minimum.reduceat(a, first, axis=0),
-                                   np.maximum.reduceat(a, first, axis=0)], axis=1), 2)
+    return a, sizes, np.minimum.reduceat(a, first, axis=0), np.maximum.reduceat(a, first, axis=0)
+
+
+def _box_keys(polys, boxes=None) -> list[tuple]:
+    """Per polygon: its bounding box rounded to 1 cm and its vertex count (a wall's key);
+    `boxes`: `_boxes(polys)` when already made."""
+    if not len(polys):
+        return []
+    _, sizes, lo, hi = boxes or _boxes(polys)
+    box = np.round(np.concatenate([lo, hi], axis=1), 2)
     return [(*row, n) for row, n in zip(box.tolist(), sizes.tolist())]
 
 
@@ -248,15 +255,14 @@ def scene_geometry(scene: Scene, cfg: RasterConfig = RasterConfig(),
     polys = obstacle_polygons(scene)
     walls = _wall_keys(scene)
     # Per obstacle, all at once: bounding-box centre, bounding radius, fixed wall or not.
-    center, radius = np.zeros((0, 2)), np.zeros(0)
+    center, radius, boxes = np.zeros((0, 2)), np.zeros(0), None
     if polys:
-        a, _, sizes = edge_arrays(polys)
-        first = np.cumsum(sizes) - sizes
-        center = 0.5 * (np.minimum.reduceat(a, first, axis=0)
-                        + np.maximum.reduceat(a, first, axis=0))
+        boxes = a, sizes, lo, hi = _boxes(polys)
+        center = 0.5 * (lo + hi)
         radius = np.maximum.reduceat(
-            np.linalg.norm(a - np.repeat(center, sizes, axis=0), axis=1), first)
-    movable = np.array([0.0 if k in walls else 1.0 for k in _box_keys(polys)])
+            np.linalg.norm(a - np.repeat(center, sizes, axis=0), axis=1),
+            np.cumsum(sizes) - sizes)
+    movable = np.array([0.0 if k in walls else 1.0 for k in _box_keys(polys, boxes)])
     big = (radius > BIG_RADIUS).astype(np.float64)
     samples, sample_owner = _samples(polys, [m == 0.0 for m in movable], cfg.spacing)
     n = len(samples)
