@@ -180,7 +180,8 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None,
     Builds the SDF of a small built-in scene (the packaged example random-4-000, in the
     published 50 x 50 m world), runs the validity and certification kernels at every row
     bucket and the roadmap's edge check at every bucket it can reach and every point count,
-    then plans that scene once per planner (steering, search and verification kernels).
+    then plans that scene once per planner (steering, search and verification kernels; the
+    classical planners with its first goal only, on a 500-vertex roadmap: `_small_roadmap`).
     Scenes whose world is not 50 x 50 m have another grid shape and compile once more in
     their first run (pass such a scene as `scene` to warm those shapes instead).
 
