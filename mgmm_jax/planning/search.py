@@ -500,10 +500,11 @@ def _rescue_group(log_weight: np.ndarray, unreached: np.ndarray, record: bool) -
 
 
 def _start_rescue(s: _State) -> _Rescue | None:
-    """The rescue for the heaviest group's goal set and next goal (None when its guide
-    sees no next goal). The window goes where that goal set's nodes came closest to the
-    goal by the guide (the stuck front; the heaviest group itself may be a fresh one
-    elsewhere, its weight not yet discounted)."""
+    """The rescue for the goal set and next goal of the heaviest group (or, every
+    `rescue_record`-th time, of the heaviest among those with the most goals reached:
+    `_rescue_group`); None when its guide sees no next goal. The window goes where that
+    goal set's nodes came closest to the goal by the guide (the stuck front; the chosen
+    group itself may be a fresh one elsewhere, its weight not yet discounted)."""
     groups, guide, tree, cfg, scene = s.groups, s.guide, s.tree, s.cfg, s.scene
     full = s.setup.full
     n = len(groups)
