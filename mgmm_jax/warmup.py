@@ -205,7 +205,14 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None,
     from mgmm_jax.planning.roadmap import _edge_clear, half_width
     from mgmm_jax.robots.models import make_robot
     from mgmm_jax.world.scene import Scene, load_scene
-    from mgmm_jax.world.sdf import ROW_BUCKETS, certified_valid, certify, map_rows, scene_sdf
+    from mgmm_jax.world.sdf import (
+        ROW_BUCKETS,
+        certified_valid,
+        certify,
+        clearances,
+        map_rows,
+        scene_sdf,
+    )
 
     t0 = time.perf_counter()
     with compile_log() as clog:
@@ -217,6 +224,7 @@ def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None,
             states = np.repeat(start[None], m, axis=0)
             certified_valid(sdf, robot, states)
             certify(sdf, robot, states)
+            clearances(sdf, robot, states)
             if m < 1024:
                 continue  # build_roadmap pads its edge batches to >= 1024 rows (pad_pow2)
             xy = states[:, :2]

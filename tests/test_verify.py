@@ -190,3 +190,113 @@ def test_collision_at_a_recorded_state(scene, solution):
     assert exact.reason == fast.reason
     step = int(re.search(r"step (\d+)", fast.reason).group(1))
     assert step < k  # the first contact comes no later than the state itself
+
+
+def _near_obstacle_steps(scene, robot, n: int, seed: int):
+    """n random steps from valid states within 0.15 m of an obstacle or a wall (the
+    kernel's clearance), fast (|v| >= 1.2) and long (dt in [0.1, 0.2]), so that many of them
+    collide before their end: (starts, controls, dt)."""
+    from mgmm_jax.world.sdf import clearances, scene_sdf
+
+    rng = np.random.default_rng(seed)
+    sdf = scene_sdf(scene)
+    lo, hi = scene.bounds[:2], scene.bounds[2:]
+    m = 80 * n
+    s = np.zeros((m, robot.dx))
+    s[:, :2] = rng.uniform(lo, hi, (m, 2))
+    s[:, 2] = rng.uniform(-np.pi, np.pi, m)
+    s[:, 3] = rng.uniform(-1.4, 1.4, m)
+    s[:, 4] = rng.choice([-1.0, 1.0], m) * rng.uniform(1.2, 2.2, m)
+    s[:, 5:] = s[:, 2:3] + rng.uniform(-0.6, 0.6, (m, robot.dx - 5))
+    body, pair = clearances(sdf, robot, s)
+    least = np.minimum(body.min(axis=1), pair.min(axis=1, initial=np.inf))
+    s = s[(least > 0.0) & (least < 0.15)][:n]
+    assert len(s) == n, "too few near-obstacle states"
+    u = np.stack([rng.uniform(-0.05, 0.05, n), rng.uniform(-0.5, 0.5, n)], axis=1)
+    return s, u, rng.uniform(0.1, 0.2, n)
+
+
+def _circles_clear(scene, robot, states) -> np.ndarray:
+    """bool[M]: every footprint circle of states f64[M, dx] lies outside every polygon and
+    farther than its radius from every polygon edge and from the scene bounds (exact, in
+    float64: the circle model the grid certifies, checked without the grid)."""
+    from mgmm_jax.robots.models import circle_centers
+
+    c = np.asarray(circle_centers(robot.to_numpy(), states, np), dtype=np.float64).reshape(-1, 2)
+    r = float(robot.circle_radius)
+    lo, hi = scene.bounds[:2], scene.bounds[2:]
+    ok = np.all((c - lo > r) & (hi - c > r), axis=1)
+    for poly in scene.polygons:
+        a, b = poly, np.roll(poly, -1, axis=0)
+        d = b - a
+        t = np.clip(np.einsum("mkj,kj->mk", c[:, None] - a, d) / np.sum(d * d, axis=1), 0, 1)
+        near = np.linalg.norm(c[:, None] - (a + t[..., None] * d), axis=-1).min(axis=1)
+        # even-odd rule: a centre inside the polygon crosses its edges an odd number of times
+        y0, y1 = a[:, 1], b[:, 1]
+        span = (y0 > c[:, 1:2]) != (y1 > c[:, 1:2])
+        xc = a[:, 0] + (c[:, 1:2] - y0) * d[:, 0] / np.where(d[:, 1] == 0, 1.0, d[:, 1])
+        inside = np.sum(span & (c[:, 0:1] < xc), axis=1) % 2 == 1
+        ok &= (near > r) & ~inside
+    return ok.reshape(len(states), -1).all(axis=1)
+
+
+def test_certify_motion_is_sound():
+    """Every near-obstacle car step that `certify_motion` certifies keeps each footprint
+    circle clear at 100 sub-steps (5x the referee's; exact distances, no grid), also when
+    the recorded end is off by a few millimetres; and it certifies a good share of them."""
+    from mgmm_jax.world.sdf import certify_motion, scene_sdf
+
+    scene = mg.load_scene(EXAMPLES / "maze-9-001.json")
+    robot = mg.make_robot("car")
+    starts, u, dt = _near_obstacle_steps(scene, robot, 400, seed=3)
+    fine = substates(robot, np.concatenate([starts, starts[-1:]]), u, dt, n=100)
+    ends = fine[-1]
+    for shift in (0.0, 0.004):
+        recorded = ends + shift * np.random.default_rng(4).standard_normal(ends.shape)
+        knots = np.stack([starts, recorded], axis=1).reshape(-1, robot.dx)
+        ok = certify_motion(scene_sdf(scene), robot, knots, np.arange(0, len(knots), 2),
+                            u, dt, ends)
+        assert 0.05 < ok.mean() < 1.0, ok.mean()
+        states = fine[:, ok].reshape(-1, robot.dx)
+        assert _circles_clear(scene, robot, states).all()
+        assert mg.is_valid_exact(scene, robot, states).all()
+
+
+def test_certify_swept_is_sound_for_the_snake():
+    """The snake's sub-states that `certify_swept` certifies from their steps' ends are
+    exactly valid (bodies, bounds and the non-adjacent body pairs)."""
+    from mgmm_jax.world.sdf import certify_swept, scene_sdf
+
+    scene = mg.load_scene(EXAMPLES / "maze-9-001.json")
+    robot = mg.make_robot("snake")
+    starts, u, dt = _near_obstacle_steps(scene, robot, 300, seed=5)
+    sub = substates(robot, np.concatenate([starts, starts[-1:]]), u, dt)
+    knots = np.stack([starts, sub[-1]], axis=1).reshape(-1, robot.dx)
+    ok = certify_swept(scene_sdf(scene), robot, knots, sub, np.arange(0, len(knots), 2))
+    assert 0.2 < ok.mean() < 1.0, ok.mean()
+    assert _circles_clear(scene, robot, sub[ok]).all()
+    assert mg.is_valid_exact(scene, robot, sub[ok]).all()
+
+
+@pytest.mark.parametrize("name", ["car", "snake"])
+def test_clearance_kernel_matches_its_definition(name):
+    """Per body, the least circle clearance; per non-adjacent body pair, the least distance
+    between their circles less two radii (brute force in numpy)."""
+    import jax.numpy as jnp
+
+    from mgmm_jax.robots.models import circle_centers
+    from mgmm_jax.world.sdf import _clearance_kernel, body_pair_slices, circle_clearance, scene_sdf
+
+    scene = mg.load_scene(EXAMPLES / "maze-9-001.json")
+    robot = mg.make_robot(name)
+    starts, _, _ = _near_obstacle_steps(scene, robot, 50, seed=7)
+    s = jnp.asarray(starts, jnp.float32)
+    body, pair = (np.asarray(x) for x in _clearance_kernel(scene_sdf(scene), robot, s))
+    c = np.asarray(circle_clearance(scene_sdf(scene), robot, circle_centers(robot, s)))
+    np.testing.assert_allclose(body, c.reshape(50, robot.n_bodies, -1).min(-1), atol=1e-5)
+    xy = np.asarray(circle_centers(robot, s))
+    want = [np.linalg.norm(xy[:, si, None] - xy[:, None, sj], axis=-1).reshape(50, -1).min(-1)
+            - 2.0 * float(robot.circle_radius) for si, sj in body_pair_slices(robot)]
+    assert pair.shape == (50, len(want))
+    if want:
+        np.testing.assert_allclose(pair, np.stack(want, axis=1), atol=1e-5)

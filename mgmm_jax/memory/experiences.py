@@ -78,7 +78,7 @@ from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import EnvExperiences, cell_pairs, cell_points, parse_cell, shard_path
 from mgmm_jax.planning.roadmap import Roadmap, RoadmapConfig, RoadmapGuide, build_roadmap
 from mgmm_jax.planning.search import SearchConfig, grouped_search
-from mgmm_jax.planning.solution import MAX_DT, STATE_TOL, SUBSTEPS, path_length, substates
+from mgmm_jax.planning.solution import MAX_DT, STATE_TOL, path_length, step_checks
 from mgmm_jax.planning.steer import (
     SWEEP_FACTOR,
     SWEEP_SLACK,
@@ -89,7 +89,14 @@ from mgmm_jax.planning.steer import (
 from mgmm_jax.robots.models import Robot, make_robot
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene, load_scene
-from mgmm_jax.world.sdf import SdfGrid, certified_valid, certify, pad_pow2, scene_sdf, sdf_lookup
+from mgmm_jax.world.sdf import (
+    SdfGrid,
+    certified_valid,
+    certify,
+    pad_pow2,
+    scene_sdf,
+    sdf_lookup,
+)
 
 METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_PREFIX, METHOD_REVERSE = 0, 1, 2, 3, 4
 METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search",
@@ -486,8 +493,9 @@ def check_trajectories(scene: Scene, sdf: SdfGrid, robot: Robot, trajs: list, st
 
     Trajectory m must start at starts[m], keep controls and durations in bounds, have every
     state within STATE_TOL of the float64 RK4 integration of the one before, be valid at
-    every state and SUBSTEPS sub-steps of every step (the grid certificate, pymunk for the
-    states it does not certify), and end inside the square squares[m] (f64[M,4]).
+    every state and between states (`solution.step_checks`: the grid certificate of whole
+    steps or of SUBSTEPS sub-states each, pymunk for the sub-states it does not certify),
+    and end inside the square squares[m] (f64[M,4]).
     """
     m = len(trajs)
     ok = np.ones(m, bool)
@@ -511,17 +519,18 @@ def check_trajectories(scene: Scene, sdf: SdfGrid, robot: Robot, trajs: list, st
         owner.append(k)
     if not owner:
         return ok
-    s_all = np.concatenate([s[:-1] for s, _, _ in subs])
+    knots = np.concatenate([s for s, _, _ in subs])
+    first = np.cumsum([0] + [len(s) for s, _, _ in subs[:-1]])
+    step_start = np.concatenate([o + np.arange(len(u)) for o, (_, u, _) in zip(first, subs)])
     u_all = np.concatenate([u for _, u, _ in subs])
     dt_all = np.concatenate([dt for _, _, dt in subs])
-    nxt = np.concatenate([s[1:] for s, _, _ in subs])
     who = np.repeat(np.asarray(owner), [len(u) for _, u, _ in subs])
-    # substates integrates from states[:-1]: give it the stacked step starts plus one row.
-    sub = substates(robot, np.concatenate([s_all, s_all[-1:]]), u_all, dt_all, SUBSTEPS)
-    bad = np.any(np.abs(sub[-1] - nxt) > STATE_TOL, axis=1)
-    check = np.concatenate([np.stack([s[0] for s, _, _ in subs]),
-                            sub.transpose(1, 0, 2).reshape(-1, robot.dx)])
-    check_who = np.concatenate([np.asarray(owner), np.repeat(who, SUBSTEPS)])
+    # Most steps are certified from their ends (`step_checks`); the grid at the sub-states
+    # of the rest, then pymunk.
+    ends, step, _, left = step_checks(sdf, robot, knots, step_start, u_all, dt_all)
+    bad = np.any(np.abs(ends - knots[step_start + 1]) > STATE_TOL, axis=1)
+    check = np.concatenate([np.stack([s[0] for s, _, _ in subs]), left])
+    check_who = np.concatenate([np.asarray(owner), who[step]])
     certified, body_free = certify(sdf, robot, check)
     todo = np.flatnonzero(~certified)
     valid = np.ones(len(check), bool)

@@ -3,12 +3,19 @@
 `verify` is the referee every planner runs on its result before returning it. It checks,
 as docs/formats.md says: the first state equals the scene's start; controls and durations are in
 bounds; each state equals the RK4 integration of the previous one (within 1e-2 in every
-coordinate); every state, and 20 integration sub-steps of every step, are valid; each goal
-is reached at its `goal_reached_at` index; and the length is the sum of the position steps.
+coordinate); every state, and the motion between states (20 integration sub-steps of every
+step, or all of it), are valid; each goal is reached at its `goal_reached_at` index; and the
+length is the sum of the position steps.
 
-Validity of the ~20 T sub-states is decided exactly (pymunk polygons). To keep that fast,
-states that the SDF grid *certifies* free (a proven lower bound on the obstacle distance,
-see `world/sdf.py`) skip the pymunk query; `exact_only=True` sends every state to pymunk.
+Validity is decided exactly (pymunk polygons) wherever the SDF grid does not *certify* it
+(a proven lower bound on the obstacle distance, see `world/sdf.py`); `exact_only=True` sends
+every state and its 20 T sub-states to pymunk. The grid certifies in two ways
+(`step_checks`): for a robot without trailers, the clearance of a step's two end states
+covers most steps' whole continuous motion (`world.sdf.certify_motion`, so every sub-step
+count a checker may use), and only the steps it leaves get their 20 sub-states checked; a
+robot with trailers gets all 20 T sub-states, most certified from the clearance of their
+step's ends less how far their bodies moved (`world.sdf.certify_swept`), the rest on the
+grid one by one.
 
 An unsolved run keeps what it did reach (OMPL's approximate solution): `Solution.partial`,
 a `PartialTrajectory` to the last goal reached, verified by the same checks except that
@@ -31,11 +38,14 @@ from mgmm_jax.errors import SolutionError
 from mgmm_jax.robots.models import Robot, make_robot, rk4_columns, robot_from_params
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene
-from mgmm_jax.world.sdf import certify, scene_sdf
+from mgmm_jax.world.sdf import certify, certify_motion, certify_swept, scene_sdf
 
 SOLUTION_FORMAT = "mgmm-solution/1"
 MAX_DT = 0.2
 SUBSTEPS = 20  # sub-steps per control step at which validity is checked
+# RK4 sub-steps of the integration check where validity needs no sub-states (robots without
+# trailers, `step_checks`); its ends differ from SUBSTEPS' by < 1e-8 at dt <= 0.2.
+INTEGRATION_SUBSTEPS = 4
 STATE_TOL = 1e-2  # per coordinate, integration vs recorded state
 START_TOL = 1e-3
 BOUND_TOL = 1e-6
@@ -327,7 +337,12 @@ class VerifyResult:
 def substates(robot: Robot, states, controls, dt, n: int = SUBSTEPS) -> np.ndarray:
     """f64[n, T, dx]: the state after j/n of every step, j = 1..n, integrated from each
     recorded state in float64 RK4 (`rk4_columns`: the numbers of `rk4`, column-wise)."""
-    s = np.array(np.asarray(states[:-1], dtype=np.float64).T)  # [dx, T]
+    return _integrate(robot, np.asarray(states, dtype=np.float64)[:-1], controls, dt, n)
+
+
+def _integrate(robot: Robot, starts, controls, dt, n: int) -> np.ndarray:
+    """f64[n, T, dx]: `substates` of the steps starting at starts f[T, dx]."""
+    s = np.array(np.asarray(starts, dtype=np.float64).T)  # [dx, T]
     u = np.ascontiguousarray(np.asarray(controls, dtype=np.float64).reshape(-1, 2).T)
     h = np.asarray(dt, dtype=np.float64).reshape(-1) / n
     out = np.empty((n, *s.shape))
@@ -335,6 +350,40 @@ def substates(robot: Robot, states, controls, dt, n: int = SUBSTEPS) -> np.ndarr
         s = rk4_columns(robot, s, u, h)
         out[j] = s
     return out.transpose(0, 2, 1)
+
+
+def step_checks(sdf, robot: Robot, knots, step_start, controls, dt):
+    """Integrate every step, and find the sub-states whose validity the grid does not
+    certify from the step's end states alone.
+
+    Robots without trailers: `certify_motion` certifies most steps' whole motion; each
+    step is integrated in INTEGRATION_SUBSTEPS sub-steps for its end, and only the steps
+    it leaves get their SUBSTEPS sub-states. Robots with trailers: all SUBSTEPS sub-states
+    of every step, then `certify_swept`.
+
+    Args:
+        sdf: the scene's grid; knots: f64[K, dx] recorded states; step t runs from
+            knots[i] to knots[i + 1], i = step_start[t]; controls f64[T, 2]; dt f64[T].
+
+    Returns:
+        (ends f64[T, dx]: each step's RK4 end, for the integration check; step i64[M],
+        sub i64[M] (1..SUBSTEPS) and states f64[M, dx]: the sub-states still to check,
+        step by step.)
+    """
+    knots = np.asarray(knots, dtype=np.float64)
+    step_start = np.asarray(step_start, dtype=np.int64)
+    controls = np.asarray(controls, dtype=np.float64).reshape(-1, 2)
+    dt = np.asarray(dt, dtype=np.float64).reshape(-1)
+    starts = knots[step_start]
+    if robot.n_trailers == 0:
+        ends = _integrate(robot, starts, controls, dt, INTEGRATION_SUBSTEPS)[-1]
+        left = np.flatnonzero(~certify_motion(sdf, robot, knots, step_start, controls, dt, ends))
+        sub = _integrate(robot, starts[left], controls[left], dt[left], SUBSTEPS)
+        step, j = np.repeat(left, SUBSTEPS), np.tile(np.arange(SUBSTEPS), len(left))
+        return ends, step, j + 1, sub.transpose(1, 0, 2).reshape(-1, robot.dx)
+    sub = _integrate(robot, starts, controls, dt, SUBSTEPS)
+    step, j = np.nonzero(~certify_swept(sdf, robot, knots, sub, step_start).T)
+    return sub[-1], step, j + 1, sub[j, step]
 
 
 def verify(scene: Scene, solution: Solution, robot: Robot | None = None,
@@ -391,42 +440,48 @@ def _verify_trajectory(scene: Scene, robot: Robot, traj, exact_only: bool,
     bad = np.flatnonzero(np.any(np.abs(u) > lim, axis=1))
     if len(bad):
         return fail(f"controls[{bad[0]}] = {u[bad[0]].tolist()} out of bounds")
-    if len(u):
-        sub = substates(robot, st, u, dt)
-        err = np.abs(sub[-1] - st[1:])
-        bad = np.flatnonzero(np.any(err > STATE_TOL, axis=1))
-        if len(bad):
-            k = bad[0]
-            return fail(f"states[{k + 1}] differs from the RK4 integration of states[{k}] by "
-                        f"{err[k].max():.3g} (> {STATE_TOL})")
-        check = np.concatenate([st[:1], sub.transpose(1, 0, 2).reshape(-1, robot.dx)])
+    # The sub-states to check and where each lies (step, sub-step 1..SUBSTEPS). The grid
+    # certifies most steps from the clearance of their ends alone (`step_checks`), the grid
+    # at each sub-state most of the rest; pymunk decides what is left exactly.
+    sdf = None if exact_only else scene_sdf(scene)
+    if sdf is None or not len(u):
+        sub = substates(robot, st, u, dt) if len(u) else np.empty((SUBSTEPS, 0, robot.dx))
+        ends, left = sub[-1], sub.transpose(1, 0, 2).reshape(-1, robot.dx)
+        step = np.repeat(np.arange(len(u)), SUBSTEPS)
+        sub_at = np.tile(np.arange(1, SUBSTEPS + 1), len(u))
     else:
-        check = st[:1]
+        ends, step, sub_at, left = step_checks(sdf, robot, st, np.arange(len(u)), u, dt)
+    err = np.abs(ends - st[1:])
+    bad = np.flatnonzero(np.any(err > STATE_TOL, axis=1))
+    if len(bad):
+        k = bad[0]
+        return fail(f"states[{k + 1}] differs from the RK4 integration of states[{k}] by "
+                    f"{err[k].max():.3g} (> {STATE_TOL})")
+    check = np.concatenate([st[:1], left])
     if deadline is not None and time.perf_counter() >= deadline:
         return fail("time_limit")
-    # The grid certifies most states; pymunk decides the rest exactly.
-    if exact_only:
+    if sdf is None:
         todo = np.arange(len(check))
         body_free = None
     else:
-        certified, body_free = certify(scene_sdf(scene), robot, check)
+        certified, body_free = certify(sdf, robot, check)
         todo = np.flatnonzero(~certified)
         body_free = body_free[todo]
     if len(todo):
         # Bodies the grid proves clear skip pymunk; the rest is decided exactly.
-        step = VERIFY_CHUNK if deadline is not None else len(todo)
+        chunk = VERIFY_CHUNK if deadline is not None else len(todo)
         parts = []
-        for a in range(0, len(todo), step):
+        for a in range(0, len(todo), chunk):
             if deadline is not None and time.perf_counter() >= deadline:
                 return fail("time_limit", len(todo))
-            parts.append(is_valid_exact(scene, robot, check[todo[a:a + step]],
+            parts.append(is_valid_exact(scene, robot, check[todo[a:a + chunk]],
                                         known_free=None if body_free is None
-                                        else body_free[a:a + step]))
+                                        else body_free[a:a + chunk]))
         exact = np.concatenate(parts)
         if not exact.all():
             k = todo[np.flatnonzero(~exact)[0]]
-            step, j = (0, 0) if k == 0 else divmod(k - 1, SUBSTEPS)
-            where = "states[0]" if k == 0 else f"step {step}, sub-step {j + 1}/{SUBSTEPS}"
+            where = ("states[0]" if k == 0
+                     else f"step {step[k - 1]}, sub-step {sub_at[k - 1]}/{SUBSTEPS}")
             return fail(f"invalid state at {where}", len(todo))
     g = scene.n_goals
     order = [int(x) for x in traj.goal_order]

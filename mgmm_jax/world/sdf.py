@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mgmm_jax import aot, pytree
+from mgmm_jax.errors import RobotError
 from mgmm_jax.robots.models import Robot, circle_centers
 from mgmm_jax.world.scene import Scene
 
@@ -445,6 +446,137 @@ def certify(sdf: SdfGrid, robot: Robot, states: np.ndarray):
     """Host wrapper of the certification: (bool[B], bool[B, NB]) for states f[B, dx]."""
     states = np.asarray(states, dtype=np.float32)
     return map_rows(lambda s: _certify_kernel(sdf, robot, s), states)
+
+
+SWEEP_MARGIN = 1e-3  # metres kept back in `certify_swept` (float32 states and clearances)
+
+
+def _min_last(x):
+    """min over the last axis by halving (jnp.min fused with the grid gathers ran ~4x
+    slower on XLA:CPU than the whole clearance kernel without it)."""
+    while x.shape[-1] > 1:
+        h = x.shape[-1] // 2
+        x = jnp.concatenate([jnp.minimum(x[..., :h], x[..., h:2 * h]), x[..., 2 * h:]], axis=-1)
+    return x[..., 0]
+
+
+@aot.jit
+def _clearance_kernel(sdf: SdfGrid, robot: Robot, states):
+    """(least certified clearance of each body's circles f32[..., NB], least clearance
+    between the circles of each body pair |i - j| >= 2 f32[..., NPAIR]) of states f32[..., dx]."""
+    centers = circle_centers(robot, states)
+    body = _min_last(circle_clearance(sdf, robot, centers).reshape(
+        *states.shape[:-1], robot.n_bodies, -1))
+    per = [_min_last(jnp.sqrt(jnp.sum((centers[..., si, None, :] - centers[..., None, sj, :]) ** 2,
+                                      -1)).reshape(*states.shape[:-1], -1))
+           - 2.0 * robot.circle_radius for si, sj in body_pair_slices(robot)]
+    pair = (jnp.stack(per, axis=-1) if per
+            else jnp.zeros(states.shape[:-1] + (0,), states.dtype))
+    return body, pair
+
+
+def clearances(sdf: SdfGrid, robot: Robot, states: np.ndarray):
+    """Host wrapper of `_clearance_kernel`, in row buckets: (f32[B, NB], f32[B, NPAIR])."""
+    states = np.asarray(states, dtype=np.float32)
+    return map_rows(lambda s: _clearance_kernel(sdf, robot, s), states)
+
+
+def _body_poses(robot: Robot, s: np.ndarray):
+    """(x, y, heading), each f64[NB, ...], of every body's reference point, for states
+    f64[..., dx] (float64 numpy; the car's is its state's, no trigonometry)."""
+    x, y, heading = [s[..., 0]], [s[..., 1]], [s[..., 2]]
+    for i in range(robot.n_trailers):
+        th = s[..., 5 + i]
+        x.append(x[-1] - robot.link * np.cos(th))
+        y.append(y[-1] - robot.link * np.sin(th))
+        heading.append(th)
+    return np.stack(x), np.stack(y), np.stack(heading)
+
+
+def certify_swept(sdf: SdfGrid, robot: Robot, knots: np.ndarray, sub: np.ndarray,
+                  step_start: np.ndarray | None = None) -> np.ndarray:
+    """bool[n, T]: the sub-states of every step that the grid certifies valid through the
+    clearance of the step's two end states alone.
+
+    The clamped distance is 1-Lipschitz (module docstring), so a circle with certified
+    clearance c at one place is still free anywhere less than c from it. A body's circles
+    move at most |dp| + rho |dtheta| (the body's reference point and heading; rho the
+    farthest circle centre from the reference point), and two bodies' circles come at most
+    the sum of their moves closer. A sub-state is certified when, from either end of its
+    step, every body's clearance and every non-adjacent pair's clearance exceed those
+    moves by SWEEP_MARGIN, and |v|, |psi| are within bounds. One kernel call on the T + 1
+    end states instead of one on the n T sub-states (20x fewer rows in `verify`); what it
+    does not certify goes to `certify`, and from there to pymunk, as before.
+
+    Args:
+        knots: f64[K, dx] end states; step t runs from knots[i] to knots[i + 1] with
+            i = step_start[t] (default: t, one chain of K = T + 1 states).
+        sub: f64[n, T, dx] sub-states of each step (`solution.substates`), integrated from
+            knots[i] (headings continuous: `verify` has checked sub[-1] against knots[i + 1]).
+    """
+    knots = np.asarray(knots, dtype=np.float64)
+    sub = np.asarray(sub, dtype=np.float64)
+    i0 = np.arange(sub.shape[1]) if step_start is None else np.asarray(step_start)
+    body_c, pair_c = clearances(sdf, robot, knots)
+    body_c = body_c.T.astype(np.float64) - SWEEP_MARGIN  # [NB, K]
+    pair_c = pair_c.T.astype(np.float64) - SWEEP_MARGIN
+    rho = float(np.max(np.linalg.norm(np.asarray(robot.circle_offsets, np.float64), axis=-1)))
+    kx, ky, kh = _body_poses(robot, knots)  # [NB, K]
+    sx, sy, sh = _body_poses(robot, sub)  # [NB, n, T]
+    pairs = [(i, j) for i in range(robot.n_bodies) for j in range(i + 2, robot.n_bodies)]
+    ok = np.zeros(sub.shape[:2], bool)
+    for end in (i0, i0 + 1):
+        move = np.hypot(sx - kx[:, None, end], sy - ky[:, None, end])
+        move += rho * np.abs(sh - kh[:, None, end])  # [NB, n, T]
+        good = np.all(body_c[:, None, end] > move, axis=0)
+        for q, (i, j) in enumerate(pairs):
+            good &= pair_c[q, end] > move[i] + move[j]
+        ok |= good
+    v_max, psi_max = float(robot.v_max), float(robot.psi_max)
+    return ok & (np.abs(sub[..., 4]) <= v_max) & (np.abs(sub[..., 3]) <= psi_max)
+
+
+def certify_motion(sdf: SdfGrid, robot: Robot, knots: np.ndarray, step_start: np.ndarray,
+                   controls: np.ndarray, dt: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """bool[T]: the steps whose whole motion, every instant of it, the grid certifies valid
+    from the clearance of their two end states (robots without trailers).
+
+    Within a step, v and psi change linearly, so |v| <= V (its larger end value) and
+    |psi| <= Psi. The reference point moves at |v cos psi| <= V and the heading turns at
+    |v sin psi| / L <= V sin(min(Psi, pi/2)) / L = W, so every footprint circle moves at
+    most S = V + rho W per second (rho: the farthest circle from the reference point). A
+    circle with certified clearance c is free anywhere less than c from where it was
+    (`certify_swept`): from the step's start (clearance c0) while S t < c0, from its end
+    while S (dt - t) < c1 - d, where c1 is the clearance at the recorded next state and d
+    bounds how far the integrated end's circles are from it. The step is certified when
+    c0 + c1 - d > S dt (less 2 SWEEP_MARGIN) and v, psi are within bounds at both ends.
+
+    Since this covers the continuous motion, it holds at whatever sub-steps a checker
+    integrates with (the RK4 sub-states are within ~1e-9 m of it at dt <= 0.2).
+
+    Args:
+        knots: f64[K, dx] recorded states; step t starts at knots[i], i = step_start[t],
+            and was recorded as ending at knots[i + 1].
+        controls: f64[T, 2] (a, omega); dt: f64[T].
+        ends: f64[T, dx] the RK4 integration of each step from its start.
+    """
+    if robot.n_trailers:
+        raise RobotError(f"certify_motion covers robots without trailers, not the {robot.name}")
+    knots = np.asarray(knots, dtype=np.float64)
+    i0 = np.asarray(step_start)
+    dt = np.asarray(dt, dtype=np.float64)
+    ends = np.asarray(ends, dtype=np.float64)
+    clear, _ = clearances(sdf, robot, knots)
+    clear = clear[:, 0].astype(np.float64)
+    rho = float(np.max(np.linalg.norm(np.asarray(robot.circle_offsets, np.float64), axis=-1)))
+    start, nxt = knots[i0], knots[i0 + 1]
+    v = np.maximum(np.abs(start[:, 4]), np.abs(ends[:, 4]))
+    psi = np.maximum(np.abs(start[:, 3]), np.abs(ends[:, 3]))
+    speed = v + rho * v * np.sin(np.minimum(psi, 0.5 * np.pi)) / float(robot.wheelbase)
+    off = (np.hypot(ends[:, 0] - nxt[:, 0], ends[:, 1] - nxt[:, 1])
+           + rho * np.abs(ends[:, 2] - nxt[:, 2]))
+    return ((clear[i0] + clear[i0 + 1] - off > speed * dt + 2.0 * SWEEP_MARGIN)
+            & (v <= float(robot.v_max)) & (psi <= float(robot.psi_max)))
 
 
 def is_valid(scene: Scene, robot: Robot, states) -> np.ndarray:
