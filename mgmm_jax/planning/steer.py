@@ -297,6 +297,11 @@ def steer_iteration(sdf: SdfGrid, robot: Robot, states, targets, key, index, cfg
 
 
 TRACK_WINDOW = 8  # path points searched ahead per step for the robot's place on the path
+# Steps per loop iteration of the rollouts' scan: its 4 rollouts make a step too small for
+# the XLA:CPU loop's own cost. Measured (one core each, 40 curve-9 MGMM runs, a 256-step
+# chunk): 1.19-1.26 ms at 1, 1.02-1.13 at 2, 1.02-1.03 at 4, 1.22-1.29 at 8; the same
+# solutions on 72 published scenes. The extension kernel's 128-wide steps gain nothing.
+TRACK_UNROLL = 4
 
 
 def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahead: int, state,
@@ -381,7 +386,8 @@ def track_one(sdf: SdfGrid, robot: Robot, cfg: SteerConfig, max_steps: int, ahea
                              slow_at=stop0, side=side, pursuit=pursuit)
     init = (state, trig0, c0, clear0, zero, err0, (reached0 & full) != full, jnp.int32(0),
             idx0, gate0, reached0)
-    carry, (states, controls, dts, hits) = jax.lax.scan(body, init, None, length=max_steps)
+    carry, (states, controls, dts, hits) = jax.lax.scan(body, init, None, length=max_steps,
+                                                        unroll=TRACK_UNROLL)
     states = jnp.concatenate([state[None], states], axis=0)
     return states, controls, dts, carry[7], hits, carry[8], carry[9], carry[10]
 
