@@ -161,3 +161,43 @@ def test_a_rescue_serves_the_record_front_when_asked():
     assert _rescue_group(log_weight, unreached, record=True) == 3  # 1 left, the heavier
     # A single record group wins whatever its weight.
     assert _rescue_group(np.array([9.0, -50.0]), np.array([0b11, 0b01]), record=True) == 1
+
+
+def test_rescue_lattices_are_kept_for_a_front_the_search_comes_back_to(example_scenes,
+                                                                        monkeypatch):
+    """`search.LATTICE_CACHE`: a rescue whose goal and window match one of the last
+    LATTICE_CACHE lattices (same guide) reuses it instead of building it again. Rescues
+    start on iteration counts, so the first 8 are the same on any machine: the search is
+    stopped at the 8th."""
+    from mgmm_jax.planning import search
+
+    class Enough(Exception):
+        pass
+
+    scene = example_scenes["maze-9-001"]
+    robot = mg.make_robot("car")
+    built, started = [], []
+    real_build, real_rescue = search.build_lattice, search._Rescue
+
+    def build(scene_, sdf, robot_, goal, window, *args, **kwargs):
+        built.append((goal, tuple(window)))
+        return real_build(scene_, sdf, robot_, goal, window, *args, **kwargs)
+
+    def rescue(lattice, *args):
+        started.append(lattice)
+        if len(started) == 8:
+            raise Enough
+        return real_rescue(lattice, *args)
+
+    monkeypatch.setattr(search, "build_lattice", build)
+    monkeypatch.setattr(search, "_Rescue", rescue)
+    with pytest.raises(Enough):
+        grouped_search(scene, scene_sdf(scene), robot, CornerGuide(scene),
+                       robot.start_state(scene.start), 0, 120.0, SearchConfig(rescue_after=5))
+    assert search.LATTICE_CACHE >= 1
+    assert len(built) < len(started)  # some rescues came back to a kept front
+    for k, key in enumerate(built):
+        earlier = built[:k]
+        if key in earlier:  # built again: LATTICE_CACHE others came in between
+            since = built[len(earlier) - earlier[::-1].index(key):k]
+            assert len(set(since)) >= search.LATTICE_CACHE, (key, since)

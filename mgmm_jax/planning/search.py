@@ -27,6 +27,7 @@ rescues that brought no new goal (`_maybe_switch`; MGMM's is DROMOS's uniform ro
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import time
@@ -380,6 +381,9 @@ class _State:
     rescues_at_gain: int = 0  # s.rescues when best_goals last grew
     fallback: object = None  # a callable returning the guide to switch to (None: none)
     switched_at: int = -1  # the iteration the search switched to it (-1: never)
+    # The last LATTICE_CACHE rescue lattices by (goal, window, guide): a stall often comes
+    # back to a front it left (`_start_rescue`).
+    lattices: collections.OrderedDict = dataclasses.field(default_factory=collections.OrderedDict)
 
     @property
     def tree(self) -> MotionTree:
@@ -489,6 +493,12 @@ def _maybe_rescue(s: _State, ids: np.ndarray) -> None:
             s.rescue.add(s.tree, new_ids)
 
 
+# Rescue lattices a search keeps (~40 MB each at the largest window): on maze-9-113 and
+# storage-16-161, 4 and 5 of their 10-11 lattices had the same goal and window as an earlier
+# one (0.2-1.0 s each to build).
+LATTICE_CACHE = 4
+
+
 def _rescue_group(log_weight: np.ndarray, unreached: np.ndarray, record: bool) -> int:
     """The group whose goal set and next goal a rescue serves: the heaviest group, or
     (`record`) the heaviest of those whose nodes have reached the most goals."""
@@ -537,8 +547,17 @@ def _start_rescue(s: _State) -> _Rescue | None:
     def exit_cost(p):
         return guide.start_costs(guide.region(p))[:, goal]
 
-    lattice = build_lattice(scene, s.sdf, s.robot, goal, (*w_lo, *w_hi), exit_cost,
-                            deadline=s.deadline)
+    window = tuple(float(v) for v in (*w_lo, *w_hi))
+    key = (goal, window, guide)  # the lattice depends on these alone
+    lattice = s.lattices.get(key)
+    if lattice is None:
+        lattice = build_lattice(scene, s.sdf, s.robot, goal, window, exit_cost,
+                                deadline=s.deadline)
+        s.lattices[key] = lattice
+        while len(s.lattices) > LATTICE_CACHE:
+            s.lattices.popitem(last=False)
+    else:
+        s.lattices.move_to_end(key)
     res = _Rescue(lattice, unreached, full, cfg)
     res.add(tree, np.flatnonzero((full & ~tree.reached[: tree.size]) == unreached))
     return res
