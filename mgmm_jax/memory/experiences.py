@@ -89,14 +89,7 @@ from mgmm_jax.planning.steer import (
 from mgmm_jax.robots.models import Robot, make_robot
 from mgmm_jax.world.exact import is_valid_exact
 from mgmm_jax.world.scene import Scene, load_scene
-from mgmm_jax.world.sdf import (
-    SdfGrid,
-    certified_valid,
-    certify,
-    pad_pow2,
-    scene_sdf,
-    sdf_lookup,
-)
+from mgmm_jax.world.sdf import SdfGrid, certified_valid, certify, pad_pow2, scene_sdf, sdf_lookup
 
 METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_PREFIX, METHOD_REVERSE = 0, 1, 2, 3, 4
 METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search",

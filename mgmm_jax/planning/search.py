@@ -493,7 +493,7 @@ def _maybe_rescue(s: _State, ids: np.ndarray) -> None:
             s.rescue.add(s.tree, new_ids)
 
 
-# Rescue lattices a search keeps (~40 MB each at the largest window): on maze-9-113 and
+# Rescue lattices a search keeps (~45 MB each at the largest window): on maze-9-113 and
 # storage-16-161, 4 and 5 of their 10-11 lattices had the same goal and window as an earlier
 # one (0.2-1.0 s each to build).
 LATTICE_CACHE = 4

@@ -44,7 +44,8 @@ SOLUTION_FORMAT = "mgmm-solution/1"
 MAX_DT = 0.2
 SUBSTEPS = 20  # sub-steps per control step at which validity is checked
 # RK4 sub-steps of the integration check where validity needs no sub-states (robots without
-# trailers, `step_checks`); its ends differ from SUBSTEPS' by < 1e-8 at dt <= 0.2.
+# trailers, `step_checks`); its ends differ from SUBSTEPS' by ~1e-7 at dt = 0.2 and full
+# controls (measured), against STATE_TOL's 1e-2.
 INTEGRATION_SUBSTEPS = 4
 STATE_TOL = 1e-2  # per coordinate, integration vs recorded state
 START_TOL = 1e-3

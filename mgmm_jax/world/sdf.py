@@ -552,7 +552,8 @@ def certify_motion(sdf: SdfGrid, robot: Robot, knots: np.ndarray, step_start: np
     c0 + c1 - d > S dt (less 2 SWEEP_MARGIN) and v, psi are within bounds at both ends.
 
     Since this covers the continuous motion, it holds at whatever sub-steps a checker
-    integrates with (the RK4 sub-states are within ~1e-9 m of it at dt <= 0.2).
+    integrates with: even one RK4 sub-step per 0.2 s step lands within 3e-5 m of the
+    motion (measured at full controls), well inside SWEEP_MARGIN.
 
     Args:
         knots: f64[K, dx] recorded states; step t starts at knots[i], i = step_start[t],
