@@ -481,6 +481,11 @@ def clearances(sdf: SdfGrid, robot: Robot, states: np.ndarray):
     return map_rows(lambda s: _clearance_kernel(sdf, robot, s), states)
 
 
+def _circle_reach(robot: Robot) -> float:
+    """The farthest footprint circle centre from its body's reference point (m)."""
+    return float(np.max(np.linalg.norm(np.asarray(robot.circle_offsets, np.float64), axis=-1)))
+
+
 def _body_poses(robot: Robot, s: np.ndarray):
     """(x, y, heading), each f64[NB, ...], of every body's reference point, for states
     f64[..., dx] (float64 numpy; the car's is its state's, no trigonometry)."""
@@ -520,7 +525,7 @@ def certify_swept(sdf: SdfGrid, robot: Robot, knots: np.ndarray, sub: np.ndarray
     body_c, pair_c = clearances(sdf, robot, knots)
     body_c = body_c.T.astype(np.float64) - SWEEP_MARGIN  # [NB, K]
     pair_c = pair_c.T.astype(np.float64) - SWEEP_MARGIN
-    rho = float(np.max(np.linalg.norm(np.asarray(robot.circle_offsets, np.float64), axis=-1)))
+    rho = _circle_reach(robot)
     kx, ky, kh = _body_poses(robot, knots)  # [NB, K]
     sx, sy, sh = _body_poses(robot, sub)  # [NB, n, T]
     pairs = [(i, j) for i in range(robot.n_bodies) for j in range(i + 2, robot.n_bodies)]
@@ -569,7 +574,7 @@ def certify_motion(sdf: SdfGrid, robot: Robot, knots: np.ndarray, step_start: np
     ends = np.asarray(ends, dtype=np.float64)
     clear, _ = clearances(sdf, robot, knots)
     clear = clear[:, 0].astype(np.float64)
-    rho = float(np.max(np.linalg.norm(np.asarray(robot.circle_offsets, np.float64), axis=-1)))
+    rho = _circle_reach(robot)
     start, nxt = knots[i0], knots[i0 + 1]
     v = np.maximum(np.abs(start[:, 4]), np.abs(ends[:, 4]))
     psi = np.maximum(np.abs(start[:, 3]), np.abs(ends[:, 3]))
