@@ -41,7 +41,7 @@ import numpy as np
 
 from mgmm_jax import aot, pytree
 from mgmm_jax.errors import RobotError
-from mgmm_jax.robots.models import Robot, circle_centers
+from mgmm_jax.robots.models import Robot, body_frames, circle_centers
 from mgmm_jax.world.scene import Scene
 
 DEFAULT_CELL = 0.05
@@ -385,14 +385,19 @@ def circle_clearance(sdf: SdfGrid, robot: Robot, centers):
     return jnp.minimum(obst, walls)
 
 
-def body_pair_slices(robot: Robot) -> list[tuple[slice, slice]]:
-    """Circle slices (body i, body j) of every body pair |i - j| >= 2, in the order of
-    `robot.self_pairs`. Circles are stored body by body, so static slices and an all-pairs
-    broadcast replace a gather of index pairs (which lowered ~20x slower on XLA:CPU)."""
+def body_pairs(robot: Robot) -> list[tuple[int, int]]:
+    """(i, j) of every body pair |i - j| >= 2, in the order of `robot.self_pairs`."""
     nb = robot.n_bodies
-    per = robot.n_circles // nb
+    return [(i, j) for i in range(nb) for j in range(i + 2, nb)]
+
+
+def body_pair_slices(robot: Robot) -> list[tuple[slice, slice]]:
+    """Circle slices (body i, body j) of every `body_pairs` pair. Circles are stored body by
+    body, so static slices and an all-pairs broadcast replace a gather of index pairs (which
+    lowered ~20x slower on XLA:CPU)."""
+    per = robot.n_circles // robot.n_bodies
     return [(slice(i * per, (i + 1) * per), slice(j * per, (j + 1) * per))
-            for i in range(nb) for j in range(i + 2, nb)]
+            for i, j in body_pairs(robot)]
 
 
 def self_clearance(robot: Robot, centers):
@@ -465,13 +470,12 @@ def _clearance_kernel(sdf: SdfGrid, robot: Robot, states):
     """(least certified clearance of each body's circles f32[..., NB], least clearance
     between the circles of each body pair |i - j| >= 2 f32[..., NPAIR]) of states f32[..., dx]."""
     centers = circle_centers(robot, states)
-    body = _min_last(circle_clearance(sdf, robot, centers).reshape(
-        *states.shape[:-1], robot.n_bodies, -1))
-    per = [_min_last(jnp.sqrt(jnp.sum((centers[..., si, None, :] - centers[..., None, sj, :]) ** 2,
-                                      -1)).reshape(*states.shape[:-1], -1))
-           - 2.0 * robot.circle_radius for si, sj in body_pair_slices(robot)]
-    pair = (jnp.stack(per, axis=-1) if per
-            else jnp.zeros(states.shape[:-1] + (0,), states.dtype))
+    lead = states.shape[:-1]
+    body = _min_last(circle_clearance(sdf, robot, centers).reshape(*lead, robot.n_bodies, -1))
+    n_pairs = len(body_pairs(robot))
+    # `self_clearance` lays the pairs' circle-pair blocks side by side, all of one size.
+    pair = (_min_last(self_clearance(robot, centers).reshape(*lead, n_pairs, -1)) if n_pairs
+            else jnp.zeros((*lead, 0), states.dtype))
     return body, pair
 
 
@@ -484,18 +488,6 @@ def clearances(sdf: SdfGrid, robot: Robot, states: np.ndarray):
 def _circle_reach(robot: Robot) -> float:
     """The farthest footprint circle centre from its body's reference point (m)."""
     return float(np.max(np.linalg.norm(np.asarray(robot.circle_offsets, np.float64), axis=-1)))
-
-
-def _body_poses(robot: Robot, s: np.ndarray):
-    """(x, y, heading), each f64[NB, ...], of every body's reference point, for states
-    f64[..., dx] (float64 numpy; the car's is its state's, no trigonometry)."""
-    x, y, heading = [s[..., 0]], [s[..., 1]], [s[..., 2]]
-    for i in range(robot.n_trailers):
-        th = s[..., 5 + i]
-        x.append(x[-1] - robot.link * np.cos(th))
-        y.append(y[-1] - robot.link * np.sin(th))
-        heading.append(th)
-    return np.stack(x), np.stack(y), np.stack(heading)
 
 
 def certify_swept(sdf: SdfGrid, robot: Robot, knots: np.ndarray, sub: np.ndarray,
@@ -523,19 +515,19 @@ def certify_swept(sdf: SdfGrid, robot: Robot, knots: np.ndarray, sub: np.ndarray
     sub = np.asarray(sub, dtype=np.float64)
     i0 = np.arange(sub.shape[1]) if step_start is None else np.asarray(step_start)
     body_c, pair_c = clearances(sdf, robot, knots)
-    body_c = body_c.T.astype(np.float64) - SWEEP_MARGIN  # [NB, K]
-    pair_c = pair_c.T.astype(np.float64) - SWEEP_MARGIN
+    body_c = body_c.astype(np.float64) - SWEEP_MARGIN  # [K, NB]
+    pair_c = pair_c.astype(np.float64) - SWEEP_MARGIN  # [K, NPAIR]
     rho = _circle_reach(robot)
-    kx, ky, kh = _body_poses(robot, knots)  # [NB, K]
-    sx, sy, sh = _body_poses(robot, sub)  # [NB, n, T]
-    pairs = [(i, j) for i in range(robot.n_bodies) for j in range(i + 2, robot.n_bodies)]
+    heading = [2, *range(5, 5 + robot.n_trailers)]  # each body's heading in the state
+    k_pos, k_head = body_frames(robot, knots, np)[0], knots[:, heading]  # [K, NB, (2)]
+    s_pos, s_head = body_frames(robot, sub, np)[0], sub[..., heading]  # [n, T, NB, (2)]
     ok = np.zeros(sub.shape[:2], bool)
     for end in (i0, i0 + 1):
-        move = np.hypot(sx - kx[:, None, end], sy - ky[:, None, end])
-        move += rho * np.abs(sh - kh[:, None, end])  # [NB, n, T]
-        good = np.all(body_c[:, None, end] > move, axis=0)
-        for q, (i, j) in enumerate(pairs):
-            good &= pair_c[q, end] > move[i] + move[j]
+        d = s_pos - k_pos[end]
+        move = np.hypot(d[..., 0], d[..., 1]) + rho * np.abs(s_head - k_head[end])  # [n, T, NB]
+        good = np.all(body_c[end] > move, axis=-1)
+        for q, (i, j) in enumerate(body_pairs(robot)):
+            good &= pair_c[end, q] > move[..., i] + move[..., j]
         ok |= good
     v_max, psi_max = float(robot.v_max), float(robot.psi_max)
     return ok & (np.abs(sub[..., 4]) <= v_max) & (np.abs(sub[..., 3]) <= psi_max)
