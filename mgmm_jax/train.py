@@ -13,6 +13,7 @@ held-out Spearman median of the predicted distances are logged as training goes.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
@@ -57,7 +58,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--executor", choices=("process", "ray"), default="process")
     p.add_argument("--ray-address")
     p.add_argument("--workers", type=int)
-    p.add_argument("--work", help="experience shard folder (default mgmm-work/<cell>-s<seed>)")
+    p.add_argument("--taut", action=argparse.BooleanOptionalAction, default=None,
+                   help="the experiences' taut round (default: ExperienceConfig's)")
+    p.add_argument("--search-tries", type=int,
+                   help="fallback searches per pair, the shortest kept (default: "
+                        "ExperienceConfig's)")
+    p.add_argument("--work", help="experience shard folder (default mgmm-work/<cell>-s<seed>); "
+                                  "shards already there are kept as they are")
     p.add_argument("--out", help="bundle file (default <cell>.npz)")
     p.add_argument("--tiny", action="store_true", help="a seconds-long setting (tests, CI)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -127,7 +134,7 @@ def run(args, log=print) -> Path:
     from mgmm_jax.memory.training import TrainConfig, centroids, prepare, train
 
     try:
-        from mgmm_jax.memory.experiences import make_experiences
+        from mgmm_jax.memory.experiences import ExperienceConfig, make_experiences
     except ImportError as exc:  # pragma: no cover - the experience maker ships with the package
         raise MgmmError(f"mgmm_jax.memory.experiences is missing ({exc})") from None
 
@@ -138,9 +145,14 @@ def run(args, log=print) -> Path:
     work = Path(args.work or f"mgmm-work/{cell}-s{args.seed}")
     out = Path(args.out or f"{cell}.npz")
     t0 = time.perf_counter()
+    if args.search_tries is not None and args.search_tries < 1:
+        raise MgmmError(f"--search-tries must be at least 1, not {args.search_tries}")
+    changes = {k: v for k, v in (("taut", args.taut), ("search_tries", args.search_tries))
+               if v is not None}
     exps = make_experiences(cell, work, scenes=args.scenes, n_envs=args.experiences,
                             seed=args.seed, executor=args.executor, workers=args.workers,
-                            ray_address=args.ray_address, progress=not args.quiet)
+                            ray_address=args.ray_address, progress=not args.quiet,
+                            cfg=dataclasses.replace(ExperienceConfig(), **changes))
     t_exp = time.perf_counter() - t0
     exps = [x for x in exps if x.ok.any()]
     if len(exps) < 2:

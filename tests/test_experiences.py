@@ -12,9 +12,9 @@ import pytest
 from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import EnvExperiences, cell_pairs, cell_points, shard_path
 from mgmm_jax.memory.experiences import (
-    METHOD_FAILED, METHOD_REVERSE, METHOD_ROLLOUT, ExperienceConfig, _goal_squares,
-    _reverse_round, check_points, env_experiences, folder_scenes, generated_scenes,
-    make_experiences, scene_seeds)
+    METHOD_FAILED, METHOD_REVERSE, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_TAUT, ExperienceConfig,
+    _goal_squares, _reverse_round, _taut_round, check_points, drivable_clearance,
+    env_experiences, folder_scenes, generated_scenes, make_experiences, scene_seeds, taut_line)
 from mgmm_jax.planning.solution import Solution, path_length, verify
 from mgmm_jax.robots.models import make_robot
 from mgmm_jax.world.scene import Scene, load_scene, save_scene
@@ -123,6 +123,112 @@ def test_reverse_round(example):
         assert path_length(t2[k][0]) <= 1.2 * path_length(back) + 1.0
     for k in set(range(len(pairs))) - {failed, longer}:  # the others are left alone
         assert (t2[k] is trajs[k]) or m2[k] == METHOD_REVERSE
+
+
+def test_taut_line(example):
+    """The pulled line keeps its ends, is no longer than the path, and every new shortcut
+    keeps the asked clearance."""
+    import jax
+
+    from mgmm_jax.world.sdf import scene_sdf, sdf_lookup
+
+    scene, (ex, *_rest) = example
+    sdf = scene_sdf(scene)
+    host = jax.tree_util.tree_map(np.asarray, sdf)
+    clear = drivable_clearance(make_robot("car"), sdf, ExperienceConfig()) + 0.25
+    for k in np.flatnonzero(ex.ok):
+        xy = ex.paths[k]
+        line = taut_line(host, xy, clear, reach=15.0)
+        np.testing.assert_allclose(line[[0, -1]], xy[[0, -1]], atol=1e-9)
+        seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
+        assert seg.sum() <= path_length(xy) + 1e-6 and seg.max() <= 15.0 + 1e-6
+        t = np.linspace(0.0, 1.0, 200)[None, :, None]
+        long = seg > 0.3  # the shortcuts (the path's own 0.25 m steps are kept as they are)
+        probe = line[:-1][long, None] + t * (line[1:] - line[:-1])[long, None]
+        assert np.all(np.asarray(sdf_lookup(sdf, probe.astype(np.float32))) >= clear - 1e-3)
+    # A free zig-zag pulls to (nearly) its straight chord.
+    zig = np.array([[20.0, 20.0], [21.0, 22.0], [22.0, 20.0], [23.0, 22.0], [24.0, 20.0]])
+    far = np.asarray(sdf_lookup(sdf, zig.astype(np.float32))).min()
+    if far > 3.0:
+        assert len(taut_line(host, zig, 0.5, reach=15.0)) == 2
+
+
+def test_taut_round(example):
+    """Every pair is driven again along the taut line of the shorter of itself and its
+    reverse reversed: a fake detour is replaced by a referee-valid, shorter trajectory from
+    rest at a; off by default nothing changes; no pair gets longer."""
+    import jax
+
+    from mgmm_jax.world.sdf import scene_sdf
+
+    scene, (ex, trajs, starts, _) = example
+    points, pairs = cell_points(CELL), cell_pairs(4)
+    squares = _goal_squares(scene, points)
+    sdf, robot = scene_sdf(scene), make_robot("car")
+    rev = {(int(a), int(b)): i for i, (a, b) in enumerate(pairs)}
+    longer = next(k for k in range(len(pairs))
+                  if ex.ok[k] and ex.ok[rev[tuple(pairs[k][::-1])]])
+    t2, m2, s2 = list(trajs), ex.method.copy(), starts.copy()
+    s, u, dt = trajs[longer]
+    zig = np.repeat(s, 3, axis=0)  # never checked: it must be replaced
+    zig[1::3, 0] += 5.0
+    t2[longer] = (zig, u, dt)
+    before = list(t2)
+    _taut_round(scene, sdf, robot, pairs, points, before, m2.copy(), s2.copy(), squares,
+                jax.random.PRNGKey(0), ExperienceConfig(), np.random.default_rng(0))
+    assert all(b is t for b, t in zip(before, t2))  # off by default
+    _taut_round(scene, sdf, robot, pairs, points, t2, m2, s2, squares, jax.random.PRNGKey(0),
+                ExperienceConfig(taut=True), np.random.default_rng(0))
+    assert m2[longer] == METHOD_TAUT
+    for k in range(len(pairs)):
+        if t2[k] is None:
+            continue
+        if k != longer:
+            assert path_length(t2[k][0]) <= path_length(trajs[k][0]) + 1e-9
+        if m2[k] == METHOD_TAUT:
+            a, b = pairs[k]
+            np.testing.assert_allclose(t2[k][0][0, :2], points[a], atol=1e-6)
+            assert t2[k][0][0, 4] == 0.0
+            _check_exact(scene, t2[k], s2[k], squares[b])
+    back = trajs[rev[tuple(pairs[longer][::-1])]][0]
+    assert path_length(t2[longer][0]) <= 1.1 * path_length(back) + 1.0
+
+
+def test_search_tries_keep_the_shortest(example, monkeypatch):
+    """With `search_tries` = 3 every fallback pair runs three searches, each with its own
+    seed, and keeps the shortest one that passes the check."""
+    import mgmm_jax.memory.experiences as E
+
+    scene = example[0]
+    seeds, passed = [], {}
+    real_search, real_check = E._fallback, E.check_trajectories
+
+    def fallback(scene, sdf, robot, rm, squares, a, b, start, seed, cfg):
+        seeds.append(seed)
+        return real_search(scene, sdf, robot, rm, squares, a, b, start, seed, cfg)
+
+    def check(scene, sdf, robot, trajs, starts, squares):
+        ok = real_check(scene, sdf, robot, trajs, starts, squares)
+        if len(trajs) == 1 and ok[0]:
+            key = (*np.round(trajs[0][0][0, :2], 6), *np.round(squares[0, :2], 6))
+            passed.setdefault(key, []).append(path_length(trajs[0][0]))
+        return ok
+
+    monkeypatch.setattr(E, "_fallback", fallback)
+    monkeypatch.setattr(E, "check_trajectories", check)
+    # No rollout: every pair goes to the searches (prefix rounds off).
+    cfg = ExperienceConfig(max_iters=0, prefix_rounds=0, search_tries=2, search_time=5.0)
+    ex = env_experiences(CELL, 0, scene, seed=1, cfg=cfg)
+    pairs = cell_pairs(4)
+    assert len(seeds) == 2 * len(pairs) and len(set(seeds)) == len(seeds)
+    assert ex.ok.mean() >= 0.75
+    for k in np.flatnonzero(ex.ok):
+        assert ex.method[k] == METHOD_SEARCH
+        # The kept one is the shortest of the checked tries from this pair's start (the
+        # check runs only on a try shorter than the best so far).
+        a, b = pairs[k]
+        tried = passed[(*np.round(ex.paths[k][0], 6), *np.round(cell_points(CELL)[b], 6))]
+        assert ex.length[k] == pytest.approx(min(tried))
 
 
 def test_points_checked():

@@ -46,3 +46,31 @@ def test_train_cli_refuses_a_bad_cell(capsys):
         from mgmm_jax.train import _cell, _parser
 
         _cell(_parser().parse_args(["--cell", "maze-9", "--grid", "2"]))
+
+
+def test_train_cli_passes_the_experience_flags(tmp_path, monkeypatch, capsys):
+    """--taut / --search-tries reach make_experiences' config; the rest stay its defaults;
+    a try count below 1 is refused before any experience is made."""
+    import mgmm_jax.memory.experiences as experiences
+    from mgmm_jax.train import main
+
+    seen = []
+
+    def fake(cell, work, cfg=None, **kw):
+        seen.append(cfg)
+        raise MgmmError("stop here")
+
+    monkeypatch.setattr(experiences, "make_experiences", fake)
+    args = ["--cell", "random-4", "--quiet", "--work", str(tmp_path / "w")]
+    assert main(args + ["--taut", "--search-tries", "3"]) == 2
+    assert main(args) == 2
+    assert main(args + ["--no-taut"]) == 2
+    default = experiences.ExperienceConfig()
+    assert (seen[0].taut, seen[0].search_tries) == (True, 3)
+    assert seen[0].taut_margin == default.taut_margin
+    assert seen[1] == default
+    assert seen[2].taut is False and seen[2].search_tries == default.search_tries
+    capsys.readouterr()
+    assert main(args + ["--search-tries", "0"]) == 2
+    assert "--search-tries must be at least 1" in capsys.readouterr().err
+    assert len(seen) == 3

@@ -189,6 +189,11 @@ def test_sdf_values_at_hand_computed_nodes():
     got = np.asarray(sdf_lookup(sdf, p))
     out = d_true > 0
     assert np.all(got[out] - np.minimum(d_true[out], BAND) <= grid_error(0.05))
+    # The host (numpy) lookup is the same interpolation.
+    import jax
+
+    host = jax.tree_util.tree_map(np.asarray, sdf)
+    np.testing.assert_allclose(sdf_lookup(host, p, xp=np), got, rtol=0, atol=1e-5)
 
 
 def test_sdf_sign_is_the_host_scanline_on_the_example_scenes(example_scenes):

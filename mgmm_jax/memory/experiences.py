@@ -92,8 +92,10 @@ from mgmm_jax.world.scene import Scene, load_scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid, certify, pad_pow2, scene_sdf, sdf_lookup
 
 METHOD_FAILED, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_PREFIX, METHOD_REVERSE = 0, 1, 2, 3, 4
+METHOD_TAUT = 5
 METHOD_NAMES = {METHOD_FAILED: "failed", METHOD_ROLLOUT: "rollout", METHOD_SEARCH: "search",
-                METHOD_PREFIX: "prefix+rollout", METHOD_REVERSE: "reverse-guided"}
+                METHOD_PREFIX: "prefix+rollout", METHOD_REVERSE: "reverse-guided",
+                METHOD_TAUT: "taut"}
 METHOD_GAVE_UP = 255  # internal: the search failed too (recorded as METHOD_FAILED)
 POINT_TOL = 1e-3  # metres: a scene's start/goal centre "is" a cell point within this
 GOAL_HALF = 1.0  # half side of a point's goal square when a scene gives none
@@ -127,7 +129,8 @@ class ExperienceConfig:
         prefix_rounds, prefix_tol, prefix_gain, prefix_detour: rounds of continuing the pairs
             left from a solved same-source trajectory (see `_continue_pairs`), each followed
             by one fallback search per source point.
-        search: the fallback grouped search; search_time (s) per pair.
+        search: the fallback grouped search; search_time (s) per pair and try;
+            search_tries: searches per pair (each its own seed), the shortest kept.
         reverse_gain: a pair whose trajectory is longer than `reverse_gain` times its
             reverse's (b -> a), or that failed where its reverse did not, is driven again
             along the reversed b -> a path (`_reverse_round`); the shorter one that passes
@@ -136,6 +139,10 @@ class ExperienceConfig:
             themselves and the memory ranks pairs better, but MGMM guided by such a
             memory searched longer (random-4 1.10x, storage-4 1.17x its time, storage-4
             97 % solved), so the shipped memories are made without it.
+        taut, taut_margin, taut_reach: the taut round (`_taut_round`): every pair is driven
+            once more along the string-pulled version of the shorter of its own path and
+            its reverse's path reversed; a shortcut must keep `drivable_clearance` plus
+            `taut_margin` m from every obstacle and be at most `taut_reach` m long.
     """
 
     roadmap: RoadmapConfig = RoadmapConfig()
@@ -157,7 +164,11 @@ class ExperienceConfig:
     steer: SteerConfig = SteerConfig(arrive=0.5, slow_clearance=0.2, jitter=0.05, reverse=0.0)
     search: SearchConfig = SearchConfig()
     search_time: float = 3.0
+    search_tries: int = 1
     reverse_gain: float = 0.0
+    taut: bool = False
+    taut_margin: float = 0.25
+    taut_reach: float = 15.0
 
 
 # --------------------------------------------------------------------------- environments
@@ -676,6 +687,77 @@ def _reverse_round(scene, sdf, robot, pairs, points, trajs, method, starts, squa
             trajs[i], method[i], starts[i] = got[j], METHOD_REVERSE, got_start[j]
 
 
+def taut_line(sdf_host: SdfGrid, xy: np.ndarray, clear: float, reach: float,
+              spacing: float = 0.25, probe: float = 0.1) -> np.ndarray:
+    """f64[n,2]: the polyline xy pulled taut: from each kept vertex, the farthest later point
+    (every `spacing` m along xy, at most `reach` m of straight line away) that a straight
+    segment reaches keeping at least `clear` m from every obstacle (the SDF grid sampled
+    every `probe` m; `sdf_host` with numpy leaves). Where no such segment leaves a point
+    (a start or goal closer than `clear` to an obstacle), the path's own next point is kept.
+    The ends stay where they are."""
+    pts = _resample(np.asarray(xy, np.float64), spacing)
+    n = len(pts)
+    if n <= 2:
+        return pts
+    span = max(int(reach / spacing), 1)
+    t = np.linspace(0.0, 1.0, max(int(np.ceil(reach / probe)), 1) + 1)
+    # A segment is free only if both its ends are: points too near an obstacle are kept
+    # without a lookup and are no shortcut's end.
+    roomy = sdf_lookup(sdf_host, pts.astype(np.float32), xp=np) >= clear
+    out = [0]
+    i = 0
+    while i < n - 1:
+        j = np.arange(i + 1, min(i + span, n - 1) + 1)
+        j = j[roomy[j]] if roomy[i] else j[:0]
+        if len(j):
+            seg = pts[i] + t[None, :, None] * (pts[j] - pts[i])[:, None, :]  # [J, S, 2]
+            free = (sdf_lookup(sdf_host, seg.astype(np.float32), xp=np) >= clear).all(axis=1)
+            j = j[free]
+        i = int(j[-1]) if len(j) else i + 1
+        out.append(i)
+    return pts[out]
+
+
+def _taut_round(scene, sdf, robot, pairs, points, trajs, method, starts, squares, key,
+                cfg: ExperienceConfig, rng) -> None:
+    """Drive every pair once more along a taut line: the shorter of its own path and its
+    reverse's path reversed (the optimal a -> b and b -> a lengths are equal), string-pulled
+    with `drivable_clearance` + `taut_margin` to spare (`taut_line`), ending at b. One
+    batched rollout of all replicas; a car that arrives, passes the check and is shorter
+    replaces the pair's trajectory (METHOD_TAUT). Its purpose: the lengths of the roadmap's
+    zig-zags, of fallback searches and of continuations are the planner's noise, not the
+    layout's; a memory is measured against these lengths and learns from these paths.
+    Updates trajs, method and starts in place."""
+    if not cfg.taut:
+        return
+    k = len(pairs)
+    index = {(int(a), int(b)): i for i, (a, b) in enumerate(pairs)}
+    length = np.array([path_length(t[0]) if t is not None else np.inf for t in trajs])
+    host = jax.tree_util.tree_map(np.asarray, sdf)
+    clear = drivable_clearance(robot, sdf, cfg) + cfg.taut_margin
+    todo, lines = [], []
+    for i, (a, b) in enumerate(pairs.tolist()):
+        r = index.get((b, a), -1)
+        own = length[i]
+        back = length[r] if r >= 0 else np.inf
+        if not np.isfinite(min(own, back)):
+            continue
+        xy = trajs[i][0][:, :2] if own <= back else trajs[r][0][::-1, :2]
+        xy = np.concatenate([points[a][None], xy, points[b][None]])
+        todo.append(i)
+        lines.append(taut_line(host, xy, clear, cfg.taut_reach))
+    if not todo:
+        return
+    todo = np.asarray(todo)
+    rep_start = _replica_starts(sdf, scene, robot, points[pairs[todo, 0]],
+                                np.stack([_facing(ln) for ln in lines]), cfg.replicas)
+    ok, got, got_start = _best_replica(scene, sdf, robot, rep_start, lines, pairs[todo, 1],
+                                       squares, key, cfg, rng)
+    for j, i in enumerate(todo.tolist()):
+        if ok[j] and path_length(got[j][0]) < length[i]:
+            trajs[i], method[i], starts[i] = got[j], METHOD_TAUT, got_start[j]
+
+
 def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str | Robot = "car",
                     cfg: ExperienceConfig = ExperienceConfig(), return_trajectories: bool = False):
     """Every ordered pair's trajectory in one environment (the per-task function).
@@ -752,16 +834,24 @@ def env_experiences(cell: str, index: int, scene: Scene, seed: int, robot: str |
         for i in left:
             _warm_search(robot)
             a, b = (int(x) for x in pairs[i])
-            got = _fallback(scene, sdf, robot, rm, squares, a, b, starts[i],
-                            int(rng.integers(2**31)), cfg)
-            if got is not None and check_trajectories(scene, sdf, robot, [got], starts[i:i + 1],
-                                                      squares[b:b + 1])[0]:
-                trajs[i], method[i] = got, METHOD_SEARCH
+            # `search_tries` searches (each its own seed); the shortest that passes.
+            best = None
+            for _ in range(cfg.search_tries):
+                got = _fallback(scene, sdf, robot, rm, squares, a, b, starts[i],
+                                int(rng.integers(2**31)), cfg)
+                if (got is not None and (best is None or path_length(got[0]) < path_length(best[0]))
+                        and check_trajectories(scene, sdf, robot, [got], starts[i:i + 1],
+                                               squares[b:b + 1])[0]):
+                    best = got
+            if best is not None:
+                trajs[i], method[i] = best, METHOD_SEARCH
             else:
                 method[i] = METHOD_GAVE_UP
     method[method == METHOD_GAVE_UP] = METHOD_FAILED
     _reverse_round(scene, sdf, robot, pairs, points, trajs, method, starts, squares,
                    jax.random.fold_in(key, 1000), cfg, rng)
+    _taut_round(scene, sdf, robot, pairs, points, trajs, method, starts, squares,
+                jax.random.fold_in(key, 2000), cfg, rng)
     ok = method != METHOD_FAILED
     length = np.array([path_length(t[0]) if t is not None else np.nan for t in trajs])
     paths = tuple(t[0][:, :2].copy() if t is not None else np.zeros((0, 2)) for t in trajs)

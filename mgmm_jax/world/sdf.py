@@ -337,24 +337,26 @@ def scene_sdf(scene: Scene, cell: float = DEFAULT_CELL) -> SdfGrid:
 # --------------------------------------------------------------------------- kernels
 
 
-def sdf_lookup(sdf: SdfGrid, points):
+def sdf_lookup(sdf: SdfGrid, points, xp=jnp):
     """Bilinear interpolation of the grid at world points.
 
     Args:
         points: f32[..., 2].
+        xp: array namespace: jnp (traced or eager), or np for host-side loops of many
+            small, differently shaped lookups (no compile per shape).
 
     Returns:
         f32[...]; outside the grid the edge value is used (bounds are tested apart).
     """
     h, w = sdf.values.shape
-    g = (points - sdf.origin) / sdf.cell
-    gx = jnp.clip(g[..., 0], 0.0, w - 1.001)
-    gy = jnp.clip(g[..., 1], 0.0, h - 1.001)
-    x0 = jnp.floor(gx)
-    y0 = jnp.floor(gy)
+    g = (points - xp.asarray(sdf.origin)) / xp.asarray(sdf.cell)
+    gx = xp.clip(g[..., 0], 0.0, w - 1.001)
+    gy = xp.clip(g[..., 1], 0.0, h - 1.001)
+    x0 = xp.floor(gx)
+    y0 = xp.floor(gy)
     fx, fy = gx - x0, gy - y0
-    i = y0.astype(jnp.int32) * w + x0.astype(jnp.int32)
-    flat = sdf.values.reshape(-1)
+    i = y0.astype(xp.int32) * w + x0.astype(xp.int32)
+    flat = xp.asarray(sdf.values).reshape(-1)
     v00 = flat[i]
     v01 = flat[i + 1]
     v10 = flat[i + w]
