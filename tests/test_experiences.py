@@ -12,9 +12,24 @@ import pytest
 from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import EnvExperiences, cell_pairs, cell_points, shard_path
 from mgmm_jax.memory.experiences import (
-    METHOD_FAILED, METHOD_REVERSE, METHOD_ROLLOUT, METHOD_SEARCH, METHOD_TAUT, ExperienceConfig,
-    _goal_squares, _reverse_round, _taut_round, check_points, drivable_clearance,
-    env_experiences, folder_scenes, generated_scenes, make_experiences, scene_seeds, taut_line)
+    METHOD_FAILED,
+    METHOD_REVERSE,
+    METHOD_ROLLOUT,
+    METHOD_SEARCH,
+    METHOD_TAUT,
+    ExperienceConfig,
+    _goal_squares,
+    _reverse_round,
+    _taut_round,
+    check_points,
+    drivable_clearance,
+    env_experiences,
+    folder_scenes,
+    generated_scenes,
+    make_experiences,
+    scene_seeds,
+    taut_line,
+)
 from mgmm_jax.planning.solution import Solution, path_length, verify
 from mgmm_jax.robots.models import make_robot
 from mgmm_jax.world.scene import Scene, load_scene, save_scene
@@ -226,7 +241,7 @@ def test_search_tries_keep_the_shortest(example, monkeypatch):
         assert ex.method[k] == METHOD_SEARCH
         # The kept one is the shortest of the checked tries from this pair's start (the
         # check runs only on a try shorter than the best so far).
-        a, b = pairs[k]
+        b = pairs[k][1]
         tried = passed[(*np.round(ex.paths[k][0], 6), *np.round(cell_points(CELL)[b], 6))]
         assert ex.length[k] == pytest.approx(min(tried))
 

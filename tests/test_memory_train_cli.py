@@ -51,7 +51,7 @@ def test_train_cli_refuses_a_bad_cell(capsys):
 def test_train_cli_passes_the_experience_flags(tmp_path, monkeypatch, capsys):
     """--taut / --search-tries reach make_experiences' config; the rest stay its defaults;
     a try count below 1 is refused before any experience is made."""
-    import mgmm_jax.memory.experiences as experiences
+    from mgmm_jax.memory import experiences
     from mgmm_jax.train import main
 
     seen = []

@@ -730,7 +730,6 @@ def _taut_round(scene, sdf, robot, pairs, points, trajs, method, starts, squares
     Updates trajs, method and starts in place."""
     if not cfg.taut:
         return
-    k = len(pairs)
     index = {(int(a), int(b)): i for i, (a, b) in enumerate(pairs)}
     length = np.array([path_length(t[0]) if t is not None else np.inf for t in trajs])
     host = jax.tree_util.tree_map(np.asarray, sdf)
