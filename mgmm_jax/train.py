@@ -149,10 +149,10 @@ def run(args, log=print) -> Path:
         raise MgmmError(f"--search-tries must be at least 1, not {args.search_tries}")
     changes = {k: v for k, v in (("taut", args.taut), ("search_tries", args.search_tries))
                if v is not None}
+    ecfg = dataclasses.replace(ExperienceConfig(), **changes)
     exps = make_experiences(cell, work, scenes=args.scenes, n_envs=args.experiences,
                             seed=args.seed, executor=args.executor, workers=args.workers,
-                            ray_address=args.ray_address, progress=not args.quiet,
-                            cfg=dataclasses.replace(ExperienceConfig(), **changes))
+                            ray_address=args.ray_address, progress=not args.quiet, cfg=ecfg)
     t_exp = time.perf_counter() - t0
     exps = [x for x in exps if x.ok.any()]
     if len(exps) < 2:
@@ -178,7 +178,10 @@ def run(args, log=print) -> Path:
             "experience_seconds": round(t_exp, 1), "train_seconds": round(res.seconds, 1),
             "images_per_second": round(res.images_per_second, 1),
             "held_out_spearman": res.history[-1][2] if res.history else None,
-            "scenes": str(args.scenes) if args.scenes else "make_family"}
+            "scenes": str(args.scenes) if args.scenes else "make_family",
+            # What made the shards of this run (shards already in --work are kept as made).
+            "experience_config": {"taut": ecfg.taut, "search_tries": ecfg.search_tries,
+                                  "reverse_gain": ecfg.reverse_gain}}
     from mgmm_jax.memory.training import MERGE, cluster_labels
 
     labels = (np.asarray(data.labels) if args.merge == MERGE

@@ -31,6 +31,7 @@ def test_train_cli_tiny_end_to_end(tmp_path, capsys):
     assert len(list((tmp_path / "work").glob("env-*.npz"))) == 4
     mem = load_memory(out)
     assert mem.cell == "random-4" and mem.meta["steps"] == 6
+    assert mem.meta["experience_config"]["taut"] is False
     pred = mem.predict(make_family("random").sample(2, 12345))
     assert pred.distances.shape == (4, 4)
     assert np.all(pred.distances[~np.eye(4, dtype=bool)] > 0)

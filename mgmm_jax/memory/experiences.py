@@ -31,14 +31,21 @@ One environment is made in batches, not one search at a time:
 5. optionally (`reverse_gain` > 0; off by default), a pair longer than `reverse_gain` times
    its reverse b -> a (or failed where b -> a arrived) is driven once more, along the
    reversed b -> a path (`_reverse_round`): the optimal lengths of the two are equal, so the
-   longer one took a detour. The shorter car that passes the check is kept.
+   longer one took a detour. The shorter car that passes the check is kept;
+6. optionally (`taut`; off by default), every pair is driven once more along a taut line
+   (`_taut_round`): the shorter of its own path and its reverse's, string-pulled with
+   `taut_margin` m to spare; the shorter car that passes the check is kept. With
+   `search_tries` > 1 the fallback search of step 4 runs that many times per pair (each its
+   own seed) and keeps the shortest checked path. Both make the planned lengths less
+   noisy (the memory is measured against them and learns from these paths) at 1-3x the time.
 
 `method` records which way each path was made (METHOD_NAMES).
 
 No long detours: rollout paths follow the car-drivable roadmap's shortest path by
 construction; a continuation's prefix must stay within `prefix_detour` of the path's length
 to where it joins; with step 5, a pair longer than its reverse is driven again along the
-reverse's path; search paths are the longest (measured in
+reverse's path, and with step 6 every pair along its shortest version pulled taut; search
+paths are the longest (measured in
 experiments/experience_quality.py, ratio length / reference). The stored path is the
 trajectory's xy polyline (no loop trimming: a trimmed trajectory would no longer be
 dynamically feasible).
