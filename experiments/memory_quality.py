@@ -114,7 +114,7 @@ def main(argv=None) -> int:
         if args.merge == 0 and len(tr) >= 10:  # as `python -m mgmm_jax.train` does
             from mgmm_jax.memory.retrieval import choose_detour
 
-            mem.detour = choose_detour(mem, tr, len(tr) - max(len(tr) // 5, 3))
+            mem.detour = choose_detour(mem, tr)
         t_train = time.perf_counter() - t0
         if args.bundle:
             save_memory(mem, args.bundle)

@@ -4,7 +4,8 @@ the bundle (for bundles made before `python -m mgmm_jax.train` chose it itself).
     python experiments/tune_detour.py BUNDLE --shards DIR --train 0-99
 
 DIR holds the experience shards the memory was trained on (shard i = environment i); the
-last 20 % of --train are scored against a library of the others (`choose_detour`).
+detour is chosen by cross-validation over --train: 5 folds, each scored against a library
+of the others (`choose_detour`).
 """
 
 from __future__ import annotations
@@ -27,9 +28,8 @@ def main(argv=None) -> int:
     exps = [EnvExperiences.load(shard_path(args.shards, i)) for i in range(int(lo), int(hi) + 1)]
     exps = [x for x in exps if x.ok.any()]
     mem = load_memory(args.bundle)
-    n_lib = len(exps) - max(len(exps) // 5, 3)
-    mem.detour = choose_detour(mem, exps, n_lib, log=print)
-    mem.meta["detour_tuned_on"] = f"training environments {n_lib}-{len(exps) - 1}"
+    mem.detour = choose_detour(mem, exps, log=print)
+    mem.meta["detour_tuned_on"] = f"training environments {args.train}, 5 folds"
     save_memory(mem, args.bundle)
     print(f"{args.bundle}: detour {mem.detour:g}")
     return 0

@@ -191,11 +191,10 @@ def run(args, log=print) -> Path:
     if args.merge == 0 and len(train_exps) >= 10:
         from mgmm_jax.memory.retrieval import choose_detour
 
-        # Chosen on training environments only: the last 20 % scored against a library of
-        # the others (the held-out ones stay unseen).
-        n_lib = len(train_exps) - max(len(train_exps) // 5, 3)
-        mem.detour = choose_detour(mem, train_exps, n_lib, log=log)
-        mem.meta["detour_tuned_on"] = f"training environments {n_lib}-{len(train_exps) - 1}"
+        # Chosen on training environments only, by cross-validation (each fold against a
+        # library of the others; the held-out ones stay unseen).
+        mem.detour = choose_detour(mem, train_exps, log=log)
+        mem.meta["detour_tuned_on"] = f"{len(train_exps)} training environments, 5 folds"
     path = save_memory(mem, out)
     log(f"memory {cell}: {path} ({os.path.getsize(path) / 1e6:.2f} MB; training "
         f"{res.seconds:.1f} s, {res.images_per_second:.0f} images/s)")

@@ -242,29 +242,39 @@ def test_pruned_memory_keeps_the_first_clusters_and_round_trips(mem_and_file, tm
         mem.pruned(0)
 
 
-def test_choose_detour_scores_left_out_training_environments(mem_and_file, tmp_path):
+def test_choose_detour_cross_validates_on_training_environments(mem_and_file, tmp_path):
+    import dataclasses
+
     from mgmm_jax.memory.metrics import spearman_median
     from mgmm_jax.memory.retrieval import DETOURS, choose_detour
 
     _, exps, path = mem_and_file
     mem = load_memory(path)
-    n_lib = len(exps) - 3
-    got = choose_detour(mem, exps, n_lib)
+    assert len(exps) == 6 and all(x.ok.any() for x in exps)
+    got = choose_detour(mem, exps, folds=3)
     assert got in DETOURS
-    # The chosen detour scores at least as well as every other one on those environments,
-    # against a library without their own experiences.
-    n_ok = np.sum([x.ok for x in exps[:n_lib]], axis=0)
-    import dataclasses
-
-    lib = dataclasses.replace(mem, cvalid=mem.cvalid & (np.arange(mem.cvalid.shape[1]) < n_ok[:, None]))
-    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps[n_lib:]])
+    # Reference, one environment at a time: fold f = environments 2f, 2f+1; each is scored
+    # against the library without the clusters of its fold (cluster c of pair k is the
+    # c-th environment with an experience of k).
     pr = mem.pairs
+    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps])
 
     def score(d):
-        return spearman_median(np.stack([lib.predict(x.scene, detour=d).distances[pr[:, 0], pr[:, 1]]
-                                         for x in exps[n_lib:]]), truth)
+        rows = []
+        for i, x in enumerate(exps):
+            cvalid = mem.cvalid.copy()
+            for k in range(len(pr)):
+                own = [e for e in range(len(exps)) if exps[e].ok[k]]
+                for c, e in enumerate(own[:cvalid.shape[1]]):
+                    if e // 2 == i // 2:
+                        cvalid[k, c] = False
+            lib = dataclasses.replace(mem, cvalid=cvalid)
+            rows.append(lib.predict(x.scene, combine="verified", detour=d).distances[pr[:, 0], pr[:, 1]])
+        return spearman_median(np.stack(rows), truth)
 
-    assert all(score(got) >= score(d) - 1e-12 for d in DETOURS)
-    assert choose_detour(mem, exps, 1) == mem.detour  # too few environments: unchanged
+    scores = {d: score(d) for d in DETOURS}
+    assert scores[got] == pytest.approx(max(scores.values()))
+    assert got == min(d for d in DETOURS if scores[d] >= scores[got] - 1e-12)  # ties: the smaller
+    assert choose_detour(mem, exps, folds=4) == mem.detour  # too few environments: unchanged
     mem.detour = got
     assert load_memory(save_memory(mem, tmp_path / "d.npz")).detour == got

@@ -391,36 +391,53 @@ class Memory:
 
 # --------------------------------------------------------------------------- building
 
-DETOURS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+# m of detour per blocked m that `choose_detour` tries. 0.25 and 0.5 joined when three of
+# the four 4-point memories chose 1, the grid's end.
+DETOURS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
+DETOUR_FOLDS = 5
 
 
-def choose_detour(mem: Memory, exps, n_library: int, detours=DETOURS, log=None) -> float:
-    """The "verified" detour that ranks pairs best on training environments left out of the
-    library: `exps[n_library:]` are scored against a copy of `mem` whose clusters are only
-    those of `exps[:n_library]` (with one cluster per experience, cluster c of a pair is its
-    c-th environment with an experience), by the Spearman median of `metrics`.
+def choose_detour(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOURS,
+                  log=None) -> float:
+    """The "verified" detour that ranks pairs best on the memory's own training environments,
+    by cross-validation: `exps` (the environments the memory was built from, in its order;
+    with one cluster per experience, cluster c of a pair is its c-th environment with an
+    experience) are split into `folds` contiguous folds, and each fold is scored against a
+    copy of `mem` whose library lacks that fold's clusters, by the Spearman median (of
+    `metrics`) over every environment of every fold.
 
-    Returns the best detour (ties: the smaller); `mem.detour` when too few environments.
+    Returns the best detour (ties: the smaller); `mem.detour` when there are fewer than
+    2 * `folds` environments with experiences.
     """
     from mgmm_jax.memory.metrics import spearman_median
 
-    tune = [x for x in exps[n_library:] if x.ok.any()]
-    if n_library < 2 or len(tune) < 3:
+    exps = [x for x in exps if x.ok.any()]
+    if folds < 2 or len(exps) < 2 * folds:
         return mem.detour
-    n_ok = np.sum([x.ok for x in exps[:n_library]], axis=0)  # per pair
-    cvalid = mem.cvalid & (np.arange(mem.cvalid.shape[1])[None, :] < n_ok[:, None])
-    lib = dataclasses.replace(mem, cvalid=cvalid)
-    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in tune])
+    ok = np.stack([x.ok for x in exps])  # E,K
+    n_c = mem.cvalid.shape[1]
+    # env[k, c]: the environment of cluster c of pair k (-1: none).
+    env = np.full(mem.cvalid.shape, -1)
+    for k in range(ok.shape[1]):
+        own = np.flatnonzero(ok[:, k])[:n_c]
+        env[k, :len(own)] = own
+    fold = np.arange(len(exps)) * folds // len(exps)
+    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps])
     pr = mem.pairs
-    scores = {}
-    for d in detours:
-        pred = [lib.predict(x.scene, combine="verified", detour=d).distances[pr[:, 0], pr[:, 1]]
-                for x in tune]
-        scores[d] = spearman_median(np.stack(pred), truth)
+    pred = {d: np.zeros(truth.shape) for d in detours}
+    for f in range(folds):
+        keep = mem.cvalid & (env >= 0) & (fold[np.maximum(env, 0)] != f)
+        lib = dataclasses.replace(mem, cvalid=keep)
+        for i in np.flatnonzero(fold == f):
+            for d in detours:
+                pred[d][i] = lib.predict(exps[i].scene, combine="verified",
+                                         detour=d).distances[pr[:, 0], pr[:, 1]]
+    scores = {d: spearman_median(pred[d], truth) for d in detours}
     best = max(detours, key=lambda d: (scores[d], -d))
     if log:
-        log(f"detour: {best} (Spearman on {len(tune)} training environments left out of the "
-            "library: " + ", ".join(f"{d:g}: {v:.3f}" for d, v in scores.items()) + ")")
+        log(f"detour: {best:g} (Spearman over {len(exps)} training environments, {folds} folds "
+            "each against a library of the others: "
+            + ", ".join(f"{d:g}: {v:.3f}" for d, v in scores.items()) + ")")
     return float(best)
 
 
