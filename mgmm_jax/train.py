@@ -166,8 +166,8 @@ def run(args, log=print) -> Path:
     data = prepare(train_exps, cfg)
     log(f"{cell}: {len(train_exps)} training and {len(eval_exps)} held-out environments, "
         f"{int(np.asarray(data.ok).sum())} experiences, "
-        f"{int(np.asarray(data.labels).max()) + 1} clusters at most per pair "
-        f"(experiences {t_exp:.1f} s)")
+        f"{int(np.asarray(data.labels).max()) + 1} groups of near-identical paths at most "
+        f"per pair for the triplet negatives (experiences {t_exp:.1f} s)")
     scorer = holdout_scorer(train_exps, eval_exps, data, cfg, args.combine) if eval_exps else None
     res = train(data, cfg, args.steps, seed=args.seed, progress=not args.quiet,
                 evaluate=scorer, eval_every=args.eval_every, log=log)
