@@ -8,7 +8,10 @@ default) whose clearance is at least c form an 8-connected graph (edge = its len
 scipy's Dijkstra from each cell point gives every a -> b distance (a point off the free
 nodes starts at the nearest free one; an unreachable pair costs 1000 m). Scored like
 `memory_quality.py`: Spearman median over environments against our planned lengths. With
-`--bundle`, the memory's own distances ("verified") on the same environments beside it.
+`--bundle`, the memory's own distances ("verified") on the same environments beside it, and
+the two combined (their minimum, their mean). On the memory's training environments the
+memory has seen the answers: score those with a library that lacks them (as
+`retrieval.choose_detour` does), not with this flag.
 Choose the clearance on training environments, report it on held-out ones. The SDF is
 clamped at `sdf.BAND` (0.65 m), so larger clearances are not available.
 """
@@ -64,6 +67,7 @@ def geodesic_distances(scene, points: np.ndarray, clearance: float, stride: int 
 
 
 def main(argv=None) -> int:
+    from mgmm_jax.errors import MgmmError
     from mgmm_jax.memory.dataset import EnvExperiences, shard_path
     from mgmm_jax.memory.metrics import spearman_median
 
@@ -75,7 +79,11 @@ def main(argv=None) -> int:
     p.add_argument("--bundle")
     p.add_argument("--out")
     args = p.parse_args(argv)
-    exps = [EnvExperiences.load(shard_path(args.shards, i)) for i in _range(args.envs)]
+    try:
+        exps = [EnvExperiences.load(shard_path(args.shards, i)) for i in _range(args.envs)]
+    except MgmmError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     exps = [x for x in exps if x.ok.any()]
     if not exps:
         print(f"error: no experiences in {args.shards} for {args.envs}", file=sys.stderr)
@@ -83,22 +91,29 @@ def main(argv=None) -> int:
     pr = exps[0].pairs
     truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps])
     res = {"shards": str(args.shards), "envs": args.envs, "n": len(exps), "geodesic": {}}
+    memory = None
+    if args.bundle:
+        from mgmm_jax.memory.bundle import load_memory
+
+        mem = load_memory(args.bundle)
+        memory = np.stack([mem.predict(x.scene).distances[pr[:, 0], pr[:, 1]] for x in exps])
+        res["memory"] = {"bundle": str(args.bundle), "spearman": spearman_median(memory, truth)}
+        print(f"{exps[0].cell} {args.envs}: memory {args.bundle}: Spearman "
+              f"{res['memory']['spearman']:.3f}")
     for c in args.clearance:
         t0 = time.perf_counter()
         pred = np.stack([geodesic_distances(x.scene, x.points, c, args.stride)[pr[:, 0], pr[:, 1]]
                          for x in exps])
         ms = (time.perf_counter() - t0) / len(exps) * 1e3
-        res["geodesic"][f"{c:g}"] = {"spearman": spearman_median(pred, truth), "ms": ms}
+        row = {"spearman": spearman_median(pred, truth), "ms": ms}
+        if memory is not None:  # the two combined: the smaller, and the mean
+            row["min_with_memory"] = spearman_median(np.minimum(pred, memory), truth)
+            row["mean_with_memory"] = spearman_median(0.5 * (pred + memory), truth)
+        res["geodesic"][f"{c:g}"] = row
+        more = "".join(f", {k.replace('_', ' ')} {row[k]:.3f}" for k in row
+                       if k.endswith("_with_memory"))
         print(f"{exps[0].cell} {args.envs}: geodesic clearance {c:g}: Spearman "
-              f"{res['geodesic'][f'{c:g}']['spearman']:.3f} ({ms:.0f} ms per environment)")
-    if args.bundle:
-        from mgmm_jax.memory.bundle import load_memory
-
-        mem = load_memory(args.bundle)
-        pred = np.stack([mem.predict(x.scene).distances[pr[:, 0], pr[:, 1]] for x in exps])
-        res["memory"] = {"bundle": str(args.bundle), "spearman": spearman_median(pred, truth)}
-        print(f"{exps[0].cell} {args.envs}: memory {args.bundle}: Spearman "
-              f"{res['memory']['spearman']:.3f}")
+              f"{row['spearman']:.3f}{more} ({ms:.0f} ms per environment)")
     if args.out:
         from mgmm_jax.atomic import write_text_atomic
 

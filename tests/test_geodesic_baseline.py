@@ -52,3 +52,21 @@ def test_a_wall_is_walked_around_and_a_closed_one_is_unreachable(geo):
     # A clearance the clamped SDF never reaches: no free node, every pair unreachable.
     far = geo.geodesic_distances(_scene([wall]), pts, 5.0)
     assert far[0, 1] == 1e3 and far[0, 0] == 0
+
+
+def test_the_script_scores_shards_and_refuses_missing_ones(geo, tmp_path, capsys):
+    import json
+
+    from memory_fixture import fixture_experiences
+
+    for x in fixture_experiences("random-4", n=3):
+        x.save(tmp_path / "shards")
+    out = tmp_path / "geo.json"
+    assert geo.main(["--shards", str(tmp_path / "shards"), "--envs", "0-2", "--clearance",
+                     "0.45", "--stride", "4", "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["n"] == 3 and set(res["geodesic"]) == {"0.45"}
+    # The fixture's lengths are roadmap shortest paths: the geodesic ranks them well.
+    assert res["geodesic"]["0.45"]["spearman"] > 0.8
+    assert geo.main(["--shards", str(tmp_path / "shards"), "--envs", "7-8"]) == 2
+    assert "env-00007.npz" in capsys.readouterr().err
