@@ -26,11 +26,6 @@ import time
 import numpy as np
 
 
-def _range(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
-
-
 def geodesic_distances(scene, points: np.ndarray, clearance: float, stride: int = 2) -> np.ndarray:
     """f64[P,P]: shortest 8-connected path lengths between `points` over the SDF nodes
     (every `stride`-th) with clearance >= `clearance`; 1000 where none."""
@@ -68,6 +63,7 @@ def geodesic_distances(scene, points: np.ndarray, clearance: float, stride: int 
 
 def main(argv=None) -> int:
     from mgmm_jax.errors import MgmmError
+    from mgmm_jax.generate import parse_seeds
     from mgmm_jax.memory.dataset import EnvExperiences, shard_path
     from mgmm_jax.memory.metrics import spearman_median
 
@@ -80,7 +76,8 @@ def main(argv=None) -> int:
     p.add_argument("--out")
     args = p.parse_args(argv)
     try:
-        exps = [EnvExperiences.load(shard_path(args.shards, i)) for i in _range(args.envs)]
+        envs = parse_seeds(args.envs, "--envs")
+        exps = [EnvExperiences.load(shard_path(args.shards, i)) for i in envs]
     except MgmmError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -35,15 +35,11 @@ from pathlib import Path
 import numpy as np
 
 
-def _range(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
-
-
 def main(argv=None) -> int:
     import jax
 
     from mgmm_jax.atomic import write_text_atomic
+    from mgmm_jax.generate import parse_seeds
     from mgmm_jax.memory.bundle import load_memory, save_memory
     from mgmm_jax.memory.dataset import EnvExperiences, shard_path
     from mgmm_jax.memory.metrics import (
@@ -93,7 +89,8 @@ def main(argv=None) -> int:
         out = [EnvExperiences.load(shard_path(args.shards, i)) for i in ids]
         return [x for x in out if x.ok.any()]
 
-    tr, ev = load(_range(args.train)), load(_range(args.eval))
+    tr = load(parse_seeds(args.train, "--train"))
+    ev = load(parse_seeds(args.eval, "--eval"))
     cell = tr[0].cell
     cfg = TrainConfig()
     t0 = time.perf_counter()

@@ -15,6 +15,7 @@ import sys
 
 
 def main(argv=None) -> int:
+    from mgmm_jax.generate import parse_seeds
     from mgmm_jax.memory.bundle import load_memory, save_memory
     from mgmm_jax.memory.dataset import EnvExperiences, shard_path
     from mgmm_jax.memory.retrieval import choose_detour
@@ -24,8 +25,8 @@ def main(argv=None) -> int:
     p.add_argument("--shards", required=True)
     p.add_argument("--train", default="0-99")
     args = p.parse_args(argv)
-    lo, _, hi = args.train.partition("-")
-    exps = [EnvExperiences.load(shard_path(args.shards, i)) for i in range(int(lo), int(hi) + 1)]
+    exps = [EnvExperiences.load(shard_path(args.shards, i))
+            for i in parse_seeds(args.train, "--train")]
     exps = [x for x in exps if x.ok.any()]
     mem = load_memory(args.bundle)
     mem.detour = choose_detour(mem, exps, log=print)

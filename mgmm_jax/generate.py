@@ -26,8 +26,9 @@ _RANGE = re.compile(r"^\s*(\d+)\s*(?:-\s*(\d+)\s*)?$")
 MAX_SEED = 99_999  # the file names hold 5 digits
 
 
-def parse_seeds(text: str) -> list[int]:
-    """Seeds from "A-B" (inclusive), "A" or a comma list of those, e.g. "0-9,20,30-31".
+def parse_seeds(text: str, option: str = "--seeds") -> list[int]:
+    """Seeds (or any indices) from "A-B" (inclusive), "A" or a comma list of those, e.g.
+    "0-9,20,30-31"; `option` names the flag in the error.
 
     Raises:
         MgmmError: a part that is not a non-negative integer or range, or B < A.
@@ -36,14 +37,14 @@ def parse_seeds(text: str) -> list[int]:
     for part in str(text).split(","):
         m = _RANGE.match(part)
         if not m:
-            raise MgmmError(f"--seeds: {part.strip()!r} is not a seed or a range A-B of "
+            raise MgmmError(f"{option}: {part.strip()!r} is not an index or a range A-B of "
                             "integers >= 0 (e.g. 0-99)")
         lo = int(m[1])
         hi = int(m[2]) if m[2] is not None else lo
         if hi < lo:
-            raise MgmmError(f"--seeds: range {part.strip()!r} ends before it starts")
+            raise MgmmError(f"{option}: range {part.strip()!r} ends before it starts")
         if hi > MAX_SEED:
-            raise MgmmError(f"--seeds: {hi} is above the largest seed {MAX_SEED}")
+            raise MgmmError(f"{option}: {hi} is above the largest index {MAX_SEED}")
         seeds.extend(range(lo, hi + 1))
     return list(dict.fromkeys(seeds))  # in order, without repeats
 
