@@ -10,7 +10,8 @@ trained on the --train shards only (no tuning on --eval) and measured on the --e
 
 * spearman: per environment, Spearman over its ordered pairs between a predictor's
   distances and our planned lengths; the median over environments. Predictors: the
-  memory's "verified", "mean5" (the seed's) and "top1" distances; "straight" (the straight
+  memory's "verified", "mean5" (the seed's) and "top1" distances; "geodesic" (the scene's
+  grid geodesic, `planning.geodesic`: no memory); "straight" (the straight
   line); "straight-checked" (the straight segment with the same obstacle check and detour
   penalty as "verified", but no memory); "library-checked" (every training path of the
   pair checked that way: the memory's paths without its encoder); "reverse-truth" (the
@@ -21,7 +22,9 @@ trained on the --train shards only (no tuning on --eval) and measured on the --e
 * clear: for the top-1 path, the share of its length at least 0.45 m from every obstacle
   (median), and the share of pairs where that is 100 %; the same for the best of the top 5;
   baselines the straight segment and a random training experience of the pair.
-* predict_ms: warm `predict` per scene (median, max), on this process's cores.
+* predict_ms: warm `predict` per scene (median, max), on this process's cores, "verified"
+  and "geodesic" (the scene's SDF built before, as a planner has it).
+* combine: the memory's own distances (what `predict` gives by default).
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ def main(argv=None) -> int:
         resample,
         train,
     )
+    from mgmm_jax.world.sdf import scene_sdf
 
     if argv is None:
         argv = sys.argv[1:]
@@ -109,9 +113,9 @@ def main(argv=None) -> int:
                                  "train_seconds": round(res.seconds, 1),
                                  "shards": str(args.shards), "train": args.train})
         if args.merge == 0 and len(tr) >= 10:  # as `python -m mgmm_jax.train` does
-            from mgmm_jax.memory.retrieval import choose_detour
+            from mgmm_jax.memory.retrieval import choose_distances
 
-            mem.detour = choose_detour(mem, tr)
+            mem.combine, mem.detour = choose_distances(mem, tr)
         t_train = time.perf_counter() - t0
         if args.bundle:
             save_memory(mem, args.bundle)
@@ -145,12 +149,12 @@ def main(argv=None) -> int:
 
     cands = [None if c == "all" else int(c) for c in str(args.candidates).split(",")]
     extra = [f"verified-c{c}" for c in cands[1:]]
-    names = ["verified", *extra, "mean5", "top1", "straight", "straight-checked", "library-checked",
-             "reverse-truth"]
+    names = ["verified", *extra, "geodesic", "mean5", "top1", "straight", "straight-checked",
+             "library-checked", "reverse-truth"]
     pred = {n: [] for n in names}
     truth, regrets = [], {n: [] for n in names}
     clear = {n: [] for n in ("top1", "best5", "straight", "random")}
-    secs = []
+    secs, secs_geo = [], []
     rng = np.random.default_rng(args.seed)
     for x in ev:
         t = np.where(x.ok, x.length, np.nan)
@@ -165,10 +169,15 @@ def main(argv=None) -> int:
               for n, c in zip(extra, cands[1:])}
         secs.append(pv.seconds)
         pm = mem.predict(x.scene, k=5, combine="mean5")
+        scene_sdf(x.scene)  # a planner has the scene's SDF grid before it predicts
+        pg = mem.predict(x.scene, k=5, combine="geodesic", candidates=cands[0], detour=detour,
+                         window=window)
+        secs_geo.append(pg.seconds)
         lh, sh = (np.asarray(a, np.float64) for a in lib_hits(scene_geometry(x.scene, mem.raster)))
         row = {
             "verified": pv.distances[pr[:, 0], pr[:, 1]],
             **{n: q.distances[pr[:, 0], pr[:, 1]] for n, q in pe.items()},
+            "geodesic": pg.distances[pr[:, 0], pr[:, 1]],
             "mean5": pm.distances[pr[:, 0], pr[:, 1]],
             "top1": mem.combined(pm.top, "top1"),
             "straight": line,
@@ -219,6 +228,10 @@ def main(argv=None) -> int:
         "clear_median": {n: float(np.median(v)) for n, v in clear.items()},
         "clear_full": {n: float(np.mean(np.asarray(v) >= 0.999)) for n, v in clear.items()},
         "predict_ms": {"median": 1e3 * float(np.median(secs)), "max": 1e3 * float(max(secs))},
+        "predict_geodesic_ms": {"median": 1e3 * float(np.median(secs_geo)),
+                                "max": 1e3 * float(max(secs_geo))},
+        # What the memory predicts by default (a bundle's choice, `choose_distances`).
+        "combine": mem.combine,
     }
     text = json.dumps(out, indent=1)
     write_text_atomic(args.out, text + "\n")
@@ -231,9 +244,10 @@ def table(files) -> str:
 
     "verified" is the run that checked every cluster (the default since it measured best).
     """
-    head = ("| cell | train / eval envs | Spearman verified | straight | straight checked | "
-            "seed mean5 | top1 | reverse truth | regret % median (mean) verified | straight | "
-            "clear top-1 median (all clear) | best of 5 | straight | random | predict ms |")
+    head = ("| cell | train / eval envs | distances | Spearman default | verified | geodesic | "
+            "straight | straight checked | "
+            "seed mean5 | top1 | reverse truth | regret % median (mean) default | straight | "
+            "clear top-1 median (all clear) | best of 5 | straight | random | predict ms default |")
     rows = [head, "|" + "---|" * (head.count("|") - 1)]
     for f in files:
         d = json.loads(Path(f).read_text())
@@ -242,14 +256,19 @@ def table(files) -> str:
             (f"verified-c{c}" for c in cands[1:] if c in ("all", "None") or int(c) >= 1000),
             "verified")
         sp, rm, rmean = d["spearman"], d["regret_median"], d["regret_mean"]
+        how = d.get("combine", "verified")
+        dflt = how if how in sp else full
+        ms = d.get(f"predict_{how}_ms", d["predict_ms"])["median"] if how == "geodesic" \
+            else d["predict_ms"]["median"]
         cm, cf = d["clear_median"], d["clear_full"]
         rows.append(
-            f"| {d['cell']} | {d['train_envs']} / {d['eval_envs']} | {sp[full]:.3f} | "
+            f"| {d['cell']} | {d['train_envs']} / {d['eval_envs']} | {how} | {sp[dflt]:.3f} | "
+            f"{sp[full]:.3f} | {sp.get('geodesic', float('nan')):.3f} | "
             f"{sp['straight']:.3f} | {sp['straight-checked']:.3f} | {sp['mean5']:.3f} | "
-            f"{sp['top1']:.3f} | {sp['reverse-truth']:.3f} | {rm[full]:.2f} ({rmean[full]:.2f}) | "
+            f"{sp['top1']:.3f} | {sp['reverse-truth']:.3f} | {rm[dflt]:.2f} ({rmean[dflt]:.2f}) | "
             f"{rm['straight']:.2f} ({rmean['straight']:.2f}) | {cm['top1']:.3f} ({cf['top1']:.2f}) | "
             f"{cm['best5']:.3f} | {cm['straight']:.3f} | {cm['random']:.3f} | "
-            f"{d['predict_ms']['median']:.1f} |")
+            f"{ms:.1f} |")
     return "\n".join(rows)
 
 

@@ -165,7 +165,9 @@ def main(argv=None) -> int:
         # The retrieval's shapes follow the scene's obstacle count (padded): compile them for
         # this scene too. Nothing is kept: the timed run predicts again.
         t = time.perf_counter()
-        memory.predict(load_scene(path))
+        from mgmm_jax.memory.guide import MAP_COMBINE
+
+        memory.predict(load_scene(path), combine=MAP_COMBINE)
         compile_s += time.perf_counter() - t
     try:
         cold = None

@@ -47,9 +47,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--holdout", type=float, default=0.1,
                    help="share of environments kept out for the logged score (default 0.1)")
     p.add_argument("--eval-every", type=int, default=200)
-    p.add_argument("--combine", default="verified",
+    p.add_argument("--combine", default="auto",
                    help="how predict makes distances: verified (retrieved paths checked in "
-                        "the scene), top1 or mean<n> (the seed's)")
+                        "the scene), geodesic (the scene's grid geodesic; paths as verified), "
+                        "top1 or mean<n> (the seed's), or auto (default: verified or "
+                        "geodesic, whichever ranks the training environments better; "
+                        "geodesic only for 4-point cells)")
     p.add_argument("--merge", type=float, default=0.0,
                    help="m: experiences of a pair whose paths are closer than this on average "
                         "share one cluster of the bundle (0: one per experience, the seed's "
@@ -130,7 +133,7 @@ def run(args, log=print) -> Path:
     from mgmm_jax.memory.augment import AugmentConfig
     from mgmm_jax.memory.bundle import save_memory
     from mgmm_jax.memory.encoder import EncoderConfig
-    from mgmm_jax.memory.retrieval import build_memory
+    from mgmm_jax.memory.retrieval import build_memory, check_combine
     from mgmm_jax.memory.training import TrainConfig, centroids, prepare, train
 
     try:
@@ -139,6 +142,8 @@ def run(args, log=print) -> Path:
         raise MgmmError(f"mgmm_jax.memory.experiences is missing ({exc})") from None
 
     cell = _cell(args)
+    if args.combine != "auto":
+        check_combine(args.combine, "--combine")
     if args.tiny:
         for k, v in TINY.items():
             setattr(args, k, v)
@@ -187,13 +192,18 @@ def run(args, log=print) -> Path:
     labels = (np.asarray(data.labels) if args.merge == MERGE
               else cluster_labels(train_exps, merge=args.merge))
     mem = build_memory(train_exps, labels, cent, res.params, cfg, cell,
-                       combine=args.combine, meta=meta)
+                       combine="verified" if args.combine == "auto" else args.combine,
+                       meta=meta)
     if args.merge == 0 and len(train_exps) >= 10:
-        from mgmm_jax.memory.retrieval import choose_detour
+        from mgmm_jax.memory.retrieval import choose_detour, choose_distances
 
         # Chosen on training environments only, by cross-validation (each fold against a
         # library of the others; the held-out ones stay unseen).
-        mem.detour = choose_detour(mem, train_exps, log=log)
+        if args.combine == "auto":
+            mem.combine, mem.detour = choose_distances(mem, train_exps, log=log)
+            mem.meta["combine_chosen_on"] = f"{len(train_exps)} training environments"
+        else:
+            mem.detour = choose_detour(mem, train_exps, log=log)
         mem.meta["detour_tuned_on"] = f"{len(train_exps)} training environments, 5 folds"
     path = save_memory(mem, out)
     log(f"memory {cell}: {path} ({os.path.getsize(path) / 1e6:.2f} MB; training "

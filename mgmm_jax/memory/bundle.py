@@ -27,6 +27,7 @@ from mgmm_jax.memory.dataset import parse_cell
 from mgmm_jax.memory.encoder import EncoderConfig
 from mgmm_jax.memory.raster import RasterConfig
 from mgmm_jax.memory.retrieval import DETOUR, Memory
+from mgmm_jax.planning.geodesic import GeodesicConfig
 
 FORMAT = "mgmm-memory"
 VERSION = 1
@@ -87,7 +88,8 @@ def memory_arrays(mem: Memory) -> dict:
                         "hidden": mem.encoder.hidden},
             "raster": {"fine": mem.raster.fine, "image": mem.raster.image,
                        "spacing": mem.raster.spacing},
-            "combine": mem.combine, "detour": mem.detour, "versions": _versions(),
+            "combine": mem.combine, "detour": mem.detour, "geodesic": mem.geodesic.as_dict(),
+            "versions": _versions(),
             "info": mem.meta}
     out = {"format": np.array(FORMAT), "version": np.array(VERSION, np.int64),
            "meta": np.array(json.dumps(meta, sort_keys=True)),
@@ -177,6 +179,7 @@ def load_memory(source) -> Memory:
                      path_xy=_dequantize(arrays["path_xy"]),
                      combine=str(meta.get("combine", "mean5")),
                      detour=float(meta.get("detour", DETOUR)),
+                     geodesic=GeodesicConfig(**meta.get("geodesic", {})),
                      meta=dict(meta.get("info", {}), versions=meta.get("versions", {})))
     except (KeyError, ValueError, TypeError) as exc:
         raise MgmmError(f"memory bundle {path}: bad metadata ({type(exc).__name__}: {exc})") \

@@ -51,7 +51,6 @@ from mgmm_jax.planning.roadmap import (
     RoadmapConfig,
     RoadmapGuide,
     connect_roadmap,
-    resample_legs,
     sample_states,
     segments_clear,
 )
@@ -532,12 +531,19 @@ class MemoryGuide(RoadmapGuide):
                                rm.xy[rm.goal_vertex[goal]][None]])
 
 
+# The distances the map takes from the memory (where the map is cut): "verified" whatever
+# the bundle's default. The tours run on the map's own distances; a bundle's "geodesic"
+# (better ranked, README) would add ~30 ms to a 4-point plan of ~50-70 ms for the few pairs
+# the map cuts.
+MAP_COMBINE = "verified"
+
+
 def predict_and_map(scene: Scene, sdf: SdfGrid, robot: Robot, memory: Memory, k: int,
                     rng: np.random.Generator, cfg: MapConfig, deadline: float | None,
                     stats: dict) -> MotionMap:
     """CallMMemory then GenerateMotionMap, timed into stats["time_memory"] / ["time_map"]."""
     t = time.perf_counter()
-    pred = memory.predict(scene, k=k)
+    pred = memory.predict(scene, k=k, combine=MAP_COMBINE)
     stats["time_memory"] = time.perf_counter() - t
     check_deadline(deadline)
     t = time.perf_counter()

@@ -13,7 +13,13 @@ the retrieved clusters (`Memory.combine`):
   the cheapest is the distance, and the returned paths are ordered by that cost. The
   planned lengths are what the memory knows; the check keeps a path that the new layout
   blocks from standing for the pair. On held-out published instances it ranks pairs better
-  than the retrieved lengths alone and than the straight line (README, "Motion memory").
+  than the retrieved lengths alone and than the straight line (README, "Motion memory");
+* "geodesic": the paths as "verified" ranks them, the distances from the scene's grid
+  geodesic (`planning.geodesic`, no learning; "verified"'s distance where the geodesic's
+  graph does not connect a pair). It costs P - 1 Dijkstra searches on the scene's SDF
+  (~30 ms for 4 points on one core, the SDF's build not counted) and ranks pairs better than
+  "verified" in the 4-point cells; `train --combine auto` picks it where it scores higher
+  on the training environments (`choose_distances`).
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import POINT_TOL, cell_pairs
 from mgmm_jax.memory.encoder import EncoderConfig, encode
 from mgmm_jax.memory.raster import RasterConfig, rasterize, scene_geometry
+from mgmm_jax.planning.geodesic import GeodesicConfig, geodesic_distances
 from mgmm_jax.world.scene import Scene
 
 
@@ -58,6 +65,23 @@ def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: R
     d, lat = _latent_distances(params, geom, centroids, cvalid, enc, rcfg)
     neg, idx = jax.lax.top_k(-d, k)
     return idx, -neg, lat
+
+
+COMBINES = ("verified", "geodesic", "top1")  # and "mean<n>"
+
+
+def _is_mean(combine: str) -> bool:
+    """"mean" (of all k) or "mean<n>", n >= 1."""
+    n = combine[4:]
+    return combine.startswith("mean") and (n == "" or (n.isdigit() and int(n) >= 1))
+
+
+def check_combine(combine: str, where: str) -> str:
+    """`combine` if it names a distance combination, else MgmmError naming `where`."""
+    if combine not in COMBINES and not _is_mean(combine):
+        raise MgmmError(f"{where}: unknown distance combination {combine!r} "
+                        f"({', '.join(COMBINES)} or mean<n>)")
+    return combine
 
 
 CHECK_SPACING = 0.5  # m between the check points of a retrieved path
@@ -193,9 +217,11 @@ class Memory:
         lengths: f32[K,C] mean planned length of each cluster's experiences.
         path_offsets: i64[K*C+1]; path_xy: f32[N,2]: cluster c of pair k's path is
             path_xy[path_offsets[k*C+c]:path_offsets[k*C+c+1]].
-        combine: how `predict` makes the distances ("verified", "top1" or "mean<n>").
+        combine: how `predict` makes the distances ("verified", "geodesic", "top1" or
+            "mean<n>").
         detour: "verified"'s m of detour per blocked m (chosen on training environments,
             `choose_detour`).
+        geodesic: the settings of "geodesic"'s grid geodesic.
         meta: free information (training settings, versions, timings).
     """
 
@@ -212,6 +238,7 @@ class Memory:
     path_xy: np.ndarray
     combine: str = "verified"
     detour: float = DETOUR
+    geodesic: GeodesicConfig = dataclasses.field(default_factory=GeodesicConfig)
     meta: dict = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
@@ -289,11 +316,11 @@ class Memory:
                                                np.maximum(top, 0)], np.nan)
         if combine == "top1":
             return lens[:, 0].astype(np.float64)
-        if combine.startswith("mean"):
+        if _is_mean(combine):
             n = int(combine[4:] or top.shape[1])
             return np.nanmean(lens[:, :n], axis=1).astype(np.float64)
         raise MgmmError(f"memory {self.cell}: unknown distance combination {combine!r} "
-                        "(top1, mean<n> or verified)")
+                        f"({', '.join(COMBINES)} or mean<n>)")
 
     def _checks(self):
         """The check points, every `CHECK_SPACING` m, of every cluster path (flat: f32[N,2],
@@ -335,7 +362,10 @@ class Memory:
             plus `detour` (default: the memory's) times the length of it that runs through
             obstacles; the
             predicted distance is the cheapest of a -> b's and b -> a's candidates (a
-            reversed path is the same geometry), and the paths are ordered by that cost.
+            reversed path is the same geometry), and the paths are ordered by that cost;
+            "geodesic": the paths of "verified", the distances of the scene's grid geodesic
+            (the memory's `geodesic` settings; the scene's SDF grid is built once per scene
+            and cached), "verified"'s where the geodesic does not connect a pair.
         rerank: with "top1"/"mean<n>", if > k, take that many nearest clusters and order
             them by how clear their path is in the scene (then by latent distance).
         """
@@ -345,9 +375,11 @@ class Memory:
         if k < 1:
             raise MgmmError(f"memory {self.cell}: k must be >= 1, got {k}")
         how = combine or self.combine
+        check_combine(how, f"memory {self.cell}")
+        checked = how in ("verified", "geodesic")
         n_c = self.centroids.shape[1]
         kk = min(int(k), n_c)
-        if how == "verified":
+        if checked:
             kq = n_c if candidates is None else min(max(kk, int(candidates)), n_c)
         else:
             n_comb = int(how[4:]) if how.startswith("mean") and how[4:].isdigit() else kk
@@ -355,19 +387,19 @@ class Memory:
         geom = scene_geometry(scene, self.raster)
         params, cents, cvalid = self._dev()
         clear = None
-        if how == "verified" or rerank:
+        if checked or rerank:
             pts, owner, counts, line, lmask, lens = self._checks()
             out = ranked_kernel(params, geom, cents, cvalid, lens, pts, owner, counts, line,
                                 lmask, np.float32(detour), self.encoder, self.raster, kq,
-                                kk if how == "verified" else kq,  # mean<n> reads n columns
-                                how == "verified", int(window))
+                                kk if checked else kq,  # mean<n> reads n columns
+                                checked, int(window))
             idx, dist, clear, cost, line_hits = (np.asarray(x) for x in out)
         else:
             idx, dist, _ = retrieve_kernel(params, geom, cents, cvalid, self.encoder,
                                            self.raster, kq)
         idx, dist = np.asarray(idx).astype(np.int64), np.asarray(dist, np.float64)
         idx = np.where(np.isfinite(dist), idx, -1)
-        if how == "verified":
+        if checked:
             straight = (np.linalg.norm(self.points[self.pairs[:, 1]]
                                        - self.points[self.pairs[:, 0]], axis=1)
                         + detour * CHECK_SPACING * line_hits.astype(np.float64))
@@ -378,10 +410,15 @@ class Memory:
         d = np.zeros((p, p))
         pr = self.pairs
         d[pr[:, 0], pr[:, 1]] = flat
-        if how == "verified":
+        if checked:
             # A path reversed is the same geometry, so b -> a's candidates bound a -> b too;
             # our planned lengths differ by direction only through the planner's noise.
             d = np.minimum(d, d.T)
+        if how == "geodesic":
+            from mgmm_jax.world.sdf import scene_sdf
+
+            g = geodesic_distances(scene_sdf(scene), self.points, self.geodesic)
+            d = np.where(np.isfinite(g), g, d)
         clear = (np.full(idx.shape, np.nan) if clear is None
                  else np.where(idx >= 0, np.asarray(clear, np.float64), np.nan))
         return Prediction(memory=self, distances=d, top=idx[:, :kk],
@@ -397,23 +434,14 @@ DETOURS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 DETOUR_FOLDS = 5
 
 
-def choose_detour(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOURS,
-                  log=None) -> float:
-    """The "verified" detour that ranks pairs best on the memory's own training environments,
-    by cross-validation: `exps` (the environments the memory was built from, in its order;
-    with one cluster per experience, cluster c of a pair is its c-th environment with an
-    experience) are split into `folds` contiguous folds, and each fold is scored against a
-    copy of `mem` whose library lacks that fold's clusters, by the Spearman median (of
-    `metrics`) over every environment of every fold.
-
-    Returns the best detour (ties: the smaller); `mem.detour` when there are fewer than
-    2 * `folds` environments with experiences.
-    """
+def _detour_scores(mem: Memory, exps, folds: int, detours) -> dict | None:
+    """{detour: cross-validated Spearman median} (`choose_detour`); None when there are
+    fewer than 2 * `folds` environments with experiences."""
     from mgmm_jax.memory.metrics import spearman_median
 
     exps = [x for x in exps if x.ok.any()]
     if folds < 2 or len(exps) < 2 * folds:
-        return mem.detour
+        return None
     ok = np.stack([x.ok for x in exps])  # E,K
     n_c = mem.cvalid.shape[1]
     # env[k, c]: the environment of cluster c of pair k (-1: none).
@@ -432,13 +460,76 @@ def choose_detour(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOURS,
             for d in detours:
                 pred[d][i] = lib.predict(exps[i].scene, combine="verified",
                                          detour=d).distances[pr[:, 0], pr[:, 1]]
-    scores = {d: spearman_median(pred[d], truth) for d in detours}
+    return {d: spearman_median(pred[d], truth) for d in detours}
+
+
+def choose_detour(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOURS,
+                  log=None) -> float:
+    """The "verified" detour that ranks pairs best on the memory's own training environments,
+    by cross-validation: `exps` (the environments the memory was built from, in its order;
+    with one cluster per experience, cluster c of a pair is its c-th environment with an
+    experience) are split into `folds` contiguous folds, and each fold is scored against a
+    copy of `mem` whose library lacks that fold's clusters, by the Spearman median (of
+    `metrics`) over every environment of every fold.
+
+    Returns the best detour (ties: the smaller); `mem.detour` when there are fewer than
+    2 * `folds` environments with experiences.
+    """
+    scores = _detour_scores(mem, exps, folds, detours)
+    if scores is None:
+        return mem.detour
     best = max(detours, key=lambda d: (scores[d], -d))
     if log:
-        log(f"detour: {best:g} (Spearman over {len(exps)} training environments, {folds} folds "
+        log(_detour_line(best, scores, len([x for x in exps if x.ok.any()]), folds))
+    return float(best)
+
+
+def _detour_line(best, scores: dict, n_env: int, folds: int) -> str:
+    return (f"detour: {best:g} (Spearman over {n_env} training environments, {folds} folds "
             "each against a library of the others: "
             + ", ".join(f"{d:g}: {v:.3f}" for d, v in scores.items()) + ")")
-    return float(best)
+
+
+# `choose_distances` considers the geodesic only for cells of at most this many points.
+# Warm medians on one core, the scene's SDF already built: the 4-point predict with the
+# geodesic 27-37 ms against 3.5-4.3 ms "verified" (published 100-129); the geodesic alone
+# 39-44 ms for 9 points and 65-71 ms for 16 (generated scenes), where "verified" ranks
+# pairs at 0.92-0.99 already and a 16-point predict has a 20 ms budget.
+GEODESIC_AUTO_POINTS = 4
+
+
+def choose_distances(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOURS,
+                     log=None) -> tuple[str, float]:
+    """(combine, detour) for a memory, chosen on its own training environments `exps`.
+
+    The detour as `choose_detour` chooses it; then "geodesic" if the cell has at most
+    `GEODESIC_AUTO_POINTS` points and the geodesic's Spearman median over the same
+    environments is higher than "verified"'s cross-validated one at that detour (the
+    geodesic learns nothing from them, so it needs no folds), else "verified". With fewer
+    than 2 * `folds` environments: (mem.combine, mem.detour).
+    """
+    from mgmm_jax.memory.metrics import spearman_median
+    from mgmm_jax.world.sdf import scene_sdf
+
+    scores = _detour_scores(mem, exps, folds, detours)
+    if scores is None:
+        return mem.combine, mem.detour
+    exps = [x for x in exps if x.ok.any()]
+    best = max(detours, key=lambda d: (scores[d], -d))
+    if log:
+        log(_detour_line(best, scores, len(exps), folds))
+    if len(mem.points) > GEODESIC_AUTO_POINTS:
+        return "verified", float(best)
+    pr = mem.pairs
+    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps])
+    geo = np.stack([geodesic_distances(scene_sdf(x.scene), mem.points, mem.geodesic)
+                    [pr[:, 0], pr[:, 1]] for x in exps])
+    g = spearman_median(np.where(np.isfinite(geo), geo, 1e3), truth)
+    how = "geodesic" if g > scores[best] else "verified"
+    if log:
+        log(f"distances: {how} (Spearman over the training environments: geodesic {g:.3f}, "
+            f"verified {scores[best]:.3f} cross-validated)")
+    return how, float(best)
 
 
 def simplify(xy: np.ndarray, tol: float = 0.05) -> np.ndarray:
