@@ -75,3 +75,44 @@ def test_train_cli_passes_the_experience_flags(tmp_path, monkeypatch, capsys):
     assert main(args + ["--search-tries", "0"]) == 2
     assert "--search-tries must be at least 1" in capsys.readouterr().err
     assert len(seen) == 3
+
+
+def test_train_cli_chooses_the_distances_on_the_training_environments(tmp_path, monkeypatch,
+                                                                       capsys):
+    """--combine auto (the default) stores what `choose_distances` picks on the training
+    environments (never the held-out ones); a named combination is kept, its detour still
+    chosen by `choose_detour`."""
+    from memory_fixture import fixture_experiences
+
+    from mgmm_jax.memory import experiences, retrieval
+    from mgmm_jax.memory.bundle import load_memory
+    from mgmm_jax.train import main
+
+    exps = list(fixture_experiences("random-4", n=12))
+    monkeypatch.setattr(experiences, "make_experiences", lambda *a, **kw: exps)
+    seen = []
+
+    def distances(mem, train_exps, log=None):
+        seen.append(("auto", [x.index for x in train_exps]))
+        return "geodesic", 0.5
+
+    def detour(mem, train_exps, log=None):
+        seen.append(("detour", [x.index for x in train_exps]))
+        return 4.0
+
+    monkeypatch.setattr(retrieval, "choose_distances", distances)
+    monkeypatch.setattr(retrieval, "choose_detour", detour)
+    args = ["--cell", "random-4", "--quiet", "--steps", "2", "--variants", "2", "--batch", "4",
+            "--latent", "8", "--centroid-variants", "2", "--holdout", "0.1", "--eval-every",
+            "100"]
+    assert main(args + ["--out", str(tmp_path / "auto.npz")]) == 0
+    mem = load_memory(tmp_path / "auto.npz")
+    assert (mem.combine, mem.detour) == ("geodesic", 0.5)
+    assert mem.meta["combine_chosen_on"] == "11 training environments"
+    assert seen[-1] == ("auto", list(range(11)))  # the 12th is held out
+    assert main(args + ["--combine", "verified", "--out", str(tmp_path / "v.npz")]) == 0
+    mem = load_memory(tmp_path / "v.npz")
+    assert (mem.combine, mem.detour) == ("verified", 4.0) and seen[-1][0] == "detour"
+    capsys.readouterr()
+    assert main(args + ["--combine", "mean", "--out", str(tmp_path / "m.npz")]) == 0
+    assert load_memory(tmp_path / "m.npz").combine == "mean"
