@@ -476,18 +476,18 @@ def choose_detour(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOURS,
     2 * `folds` environments with experiences.
     """
     scores = _detour_scores(mem, exps, folds, detours)
-    if scores is None:
-        return mem.detour
-    best = max(detours, key=lambda d: (scores[d], -d))
+    return mem.detour if scores is None else _best_detour(scores, exps, folds, log)
+
+
+def _best_detour(scores: dict, exps, folds: int, log) -> float:
+    """The best-scoring detour (ties: the smaller), logged with every score."""
+    best = max(scores, key=lambda d: (scores[d], -d))
     if log:
-        log(_detour_line(best, scores, len([x for x in exps if x.ok.any()]), folds))
-    return float(best)
-
-
-def _detour_line(best, scores: dict, n_env: int, folds: int) -> str:
-    return (f"detour: {best:g} (Spearman over {n_env} training environments, {folds} folds "
+        n_env = len([x for x in exps if x.ok.any()])
+        log(f"detour: {best:g} (Spearman over {n_env} training environments, {folds} folds "
             "each against a library of the others: "
             + ", ".join(f"{d:g}: {v:.3f}" for d, v in scores.items()) + ")")
+    return float(best)
 
 
 # `choose_distances` considers the geodesic only for cells of at most this many points.
@@ -514,22 +514,20 @@ def choose_distances(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOU
     scores = _detour_scores(mem, exps, folds, detours)
     if scores is None:
         return mem.combine, mem.detour
-    exps = [x for x in exps if x.ok.any()]
-    best = max(detours, key=lambda d: (scores[d], -d))
-    if log:
-        log(_detour_line(best, scores, len(exps), folds))
+    best = _best_detour(scores, exps, folds, log)
     if len(mem.points) > GEODESIC_AUTO_POINTS:
-        return "verified", float(best)
+        return "verified", best
+    exps = [x for x in exps if x.ok.any()]
     pr = mem.pairs
     truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps])
     geo = np.stack([geodesic_distances(scene_sdf(x.scene), mem.points, mem.geodesic)
                     [pr[:, 0], pr[:, 1]] for x in exps])
-    g = spearman_median(np.where(np.isfinite(geo), geo, 1e3), truth)
+    g = spearman_median(np.where(np.isfinite(geo), geo, 1e3), truth)  # unconnected: last
     how = "geodesic" if g > scores[best] else "verified"
     if log:
         log(f"distances: {how} (Spearman over the training environments: geodesic {g:.3f}, "
             f"verified {scores[best]:.3f} cross-validated)")
-    return how, float(best)
+    return how, best
 
 
 def simplify(xy: np.ndarray, tol: float = 0.05) -> np.ndarray:
