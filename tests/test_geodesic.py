@@ -58,6 +58,16 @@ def test_a_wall_is_walked_around_and_a_closed_one_is_unreachable():
     assert far[0, 1] == np.inf and far[0, 0] == 0
 
 
+def test_the_scene_bounds_are_walls():
+    # A wall from y = 1 to the top bound: the 1 m gap below it is too narrow for 0.65 m of
+    # clearance on both sides, and the SDF grid's margin beyond y = 0 is not the scene.
+    pts = np.array([[10.0, 25.0], [40.0, 25.0]])
+    wall = Box(np.array([25.0, 25.5]), np.array([0.5, 24.5]))  # x 24.5-25.5, y 1-50
+    assert geodesic_distances(scene_sdf(_scene([wall])), pts)[0, 1] == np.inf
+    clr = node_clearance(scene_sdf(_scene([])), 7)[0]
+    assert clr.min() < 0 and np.isfinite(clr).all()  # nodes past the bounds: negative
+
+
 def test_clearance_beyond_the_sdf_band_grows_with_the_distance():
     wall = Box(np.array([25.0, 25.0]), np.array([0.5, 10.0]))
     sdf = scene_sdf(_scene([wall]))
@@ -69,7 +79,12 @@ def test_clearance_beyond_the_sdf_band_grows_with_the_distance():
     assert np.all(np.diff(c) >= -1e-9) and c[-1] > BAND + 5.0
     # Within ~one node of the true distance to the wall's face (x = 25.5).
     np.testing.assert_allclose(c[c > BAND], xs[right][c > BAND] - 25.5, atol=h + 0.05)
-    assert np.all(np.isinf(node_clearance(scene_sdf(_scene([])), 7)[0]))
+    # No obstacle: the distance to the scene's bounds.
+    clr, h, origin = node_clearance(scene_sdf(_scene([])), 7)
+    x = origin[0] + h * np.arange(clr.shape[1])
+    y = origin[1] + h * np.arange(clr.shape[0])
+    np.testing.assert_allclose(clr, np.minimum(np.minimum(y, 50 - y)[:, None],
+                                               np.minimum(x, 50 - x)[None]))
 
 
 @pytest.mark.parametrize("bad", [{"stride": 0}, {"stride": 1.5}, {"clearance": -1.0},

@@ -2,8 +2,8 @@
 
     d = geodesic_distances(scene_sdf(scene), points)     # f64[P,P], inf where unreachable
 
-The scene's SDF nodes (every `stride`-th of the 0.05 m grid) whose obstacle clearance is at
-least `clearance` form a graph; each node is joined to its 16 neighbours (the 8 around it
+The scene's SDF nodes (every `stride`-th of the 0.05 m grid) whose clearance from every
+obstacle and from the scene's bounds is at least `clearance` form a graph; each node is joined to its 16 neighbours (the 8 around it
 and the 8 knight moves, whose two straddled nodes must be in the graph too: the metric's
 direction error falls from 8 % to 3 %). An edge costs its length times
 `1 + penalty * max(0, comfort - clearance)` (the mean of its two ends), so a path prefers
@@ -61,19 +61,27 @@ class GeodesicConfig:
 
 
 def node_clearance(sdf: SdfGrid, stride: int) -> tuple[np.ndarray, float, np.ndarray]:
-    """(f64[H,W] clearance of every `stride`-th SDF node, node spacing h, origin f64[2]);
-    beyond the SDF's band the clearance is the band plus the distance to the band's edge."""
+    """(f64[H,W] clearance of every `stride`-th SDF node, node spacing h, origin f64[2]):
+    the distance to the nearest obstacle or scene bound (negative outside the bounds or inside
+    an obstacle); beyond the SDF's band, the band plus the distance to the band's edge."""
     from scipy.ndimage import distance_transform_edt
 
     v = np.asarray(sdf.values, np.float64)[::stride, ::stride]
     h = float(sdf.cell) * stride
+    origin = np.asarray(sdf.origin, np.float64)
     far = v >= BAND - 1e-4
     if far.all():  # no obstacle within the band of any node
         v = np.full_like(v, np.inf)
     elif far.any():
         # distance (in nodes) to the nearest node inside the band: >= 1 on far nodes
         v = np.where(far, BAND + (distance_transform_edt(far) - 1.0) * h, v)
-    return v, h, np.asarray(sdf.origin, np.float64)
+    # The scene's bounds are walls too (the grid runs a margin past them).
+    x0, y0, x1, y1 = np.asarray(sdf.bounds, np.float64)
+    xs = origin[0] + h * np.arange(v.shape[1])
+    ys = origin[1] + h * np.arange(v.shape[0])
+    to_x = np.minimum(xs - x0, x1 - xs)
+    to_y = np.minimum(ys - y0, y1 - ys)
+    return np.minimum(v, np.minimum(to_y[:, None], to_x[None, :])), h, origin
 
 
 def geodesic_distances(sdf: SdfGrid, points, cfg: GeodesicConfig = GeodesicConfig()
@@ -125,7 +133,7 @@ def geodesic_distances(sdf: SdfGrid, points, cfg: GeodesicConfig = GeodesicConfi
     d = dijkstra(graph, directed=False, indices=near[:-1])[:, near]  # P-1, P
     d = d + lead[:-1, None] + lead[None, :]
     out[:-1] = d
-    out[-1] = d[:, -1].tolist() + [0.0]
+    out[-1, :-1] = d[:, -1]
     out = np.minimum(out, out.T)
     np.fill_diagonal(out, 0.0)
     return out
