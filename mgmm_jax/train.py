@@ -52,7 +52,7 @@ def _parser() -> argparse.ArgumentParser:
                         "the scene), geodesic (the scene's grid geodesic; paths as verified), "
                         "top1 or mean<n> (the seed's), or auto (default: verified or "
                         "geodesic, whichever ranks the training environments better; "
-                        "geodesic only for 4-point cells)")
+                        "geodesic only for cells of up to 9 points)")
     p.add_argument("--merge", type=float, default=0.0,
                    help="m: experiences of a pair whose paths are closer than this on average "
                         "share one cluster of the bundle (0: one per experience, the seed's "

@@ -199,3 +199,31 @@ def test_the_script_scores_shards_and_refuses_missing_ones(script, tmp_path, cap
     assert script.main(["--shards", str(tmp_path / "shards"), "--envs", "0-2",
                         "--stride", "0"]) == 2
     assert "geodesic: stride" in capsys.readouterr().err
+
+
+def test_tune_detour_keeps_the_detour_when_asked(tmp_path, capsys):
+    """experiments/tune_detour.py --distances --keep-detour chooses the distances at the
+    bundle's own detour and leaves the detour (it orders MGMM's paths) as it was."""
+    from memory_fixture import fixture_experiences, small_memory
+
+    from mgmm_jax.memory.bundle import load_memory, save_memory
+
+    spec = importlib.util.spec_from_file_location(
+        "tune_detour", ROOT / "experiments" / "tune_detour.py")
+    tune = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tune)
+    for x in fixture_experiences("random-4", n=10):
+        x.save(tmp_path / "shards")
+    mem = dataclasses.replace(small_memory()[0], detour=3.0)
+    bundle = save_memory(mem, tmp_path / "m.npz")
+    base = [str(bundle), "--shards", str(tmp_path / "shards"), "--train", "0-9"]
+    assert tune.main(base + ["--keep-detour"]) == 2
+    assert "--keep-detour leaves nothing to choose" in capsys.readouterr().err
+    assert tune.main(base + ["--distances", "--keep-detour"]) == 0
+    out = capsys.readouterr().out
+    assert "detour: 3 (" in out and "3: " in out and "distances: " in out
+    back = load_memory(bundle)
+    assert back.detour == 3.0 and back.combine in ("verified", "geodesic")
+    assert back.meta["combine_chosen_on"] == "training environments 0-9"
+    assert tune.main(base[:1] + ["--shards", str(tmp_path / "none")]) == 2
+    assert "env-00000.npz" in capsys.readouterr().err

@@ -17,9 +17,10 @@ the retrieved clusters (`Memory.combine`):
 * "geodesic": the paths as "verified" ranks them, the distances from the scene's grid
   geodesic (`planning.geodesic`, no learning; "verified"'s distance where the geodesic's
   graph does not connect a pair). It costs P - 1 Dijkstra searches on the scene's SDF
-  (~30 ms for 4 points on one core, the SDF's build not counted) and ranks pairs better than
-  "verified" in the 4-point cells; `train --combine auto` picks it where it scores higher
-  on the training environments (`choose_distances`).
+  (~30 ms for 4 points, ~40 for 9, ~70 for 16 on one core, the SDF's build not counted) and
+  ranks pairs better than "verified" in the 4- and 9-point cells; `train --combine auto`
+  picks it where it scores higher on the training environments, 16-point cells excepted
+  (`choose_distances`).
 """
 
 from __future__ import annotations
@@ -493,9 +494,9 @@ def _best_detour(scores: dict, exps, folds: int, log) -> float:
 # `choose_distances` considers the geodesic only for cells of at most this many points.
 # Warm medians on one core, the scene's SDF already built: the 4-point predict with the
 # geodesic 27-37 ms against 3.5-4.3 ms "verified" (published 100-129); the geodesic alone
-# 39-44 ms for 9 points and 65-71 ms for 16 (generated scenes), where "verified" ranks
-# pairs at 0.92-0.99 already and a 16-point predict has a 20 ms budget.
-GEODESIC_AUTO_POINTS = 4
+# 39-44 ms for 9 points and 65-71 ms for 16 (generated scenes); a 16-point predict has a
+# 20 ms budget (all 240 pairs), so 16-point cells keep "verified".
+GEODESIC_AUTO_POINTS = 9
 
 
 def choose_distances(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOURS,
