@@ -31,7 +31,7 @@ def main(argv=None) -> int:
     from mgmm_jax.errors import MgmmError
     from mgmm_jax.generate import parse_seeds
     from mgmm_jax.memory.dataset import EnvExperiences, shard_path
-    from mgmm_jax.memory.metrics import spearman_median
+    from mgmm_jax.memory.metrics import planned_lengths, spearman_median
     from mgmm_jax.planning.geodesic import GeodesicConfig, geodesic_distances
     from mgmm_jax.world.sdf import scene_sdf
 
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
         print(f"error: no experiences in {args.shards} for {args.envs}", file=sys.stderr)
         return 2
     pr = exps[0].pairs
-    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps])
+    truth = planned_lengths(exps)
     res = {"shards": str(args.shards), "envs": args.envs, "n": len(exps),
            "settings": {k: v for k, v in cfgs[0].as_dict().items() if k != "clearance"},
            "geodesic": {}}

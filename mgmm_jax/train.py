@@ -97,7 +97,7 @@ def holdout_scorer(train_exps, eval_exps, data, cfg, combine: str = "mean5"):
     import jax.numpy as jnp
 
     from mgmm_jax.memory.encoder import encode
-    from mgmm_jax.memory.metrics import spearman_median
+    from mgmm_jax.memory.metrics import planned_lengths, spearman_median
     from mgmm_jax.memory.raster import rasterize, stack_geometries
 
     n = (int(combine[4:]) if combine.startswith("mean") and combine[4:].isdigit()
@@ -107,7 +107,7 @@ def holdout_scorer(train_exps, eval_exps, data, cfg, combine: str = "mean5"):
     eval_img = img(jax.device_put(stack_geometries([x.scene for x in eval_exps], cfg.raster)))
     lengths = np.stack([x.length for x in train_exps]).T  # K,E
     ok = np.asarray(data.ok).T
-    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in eval_exps])
+    truth = planned_lengths(eval_exps)
     kk = min(n, lengths.shape[1])
 
     @jax.jit

@@ -7,6 +7,7 @@
   scene's SDF grid.
 * `tour_regret`: what a distance table costs the tour: the exact open tour chosen on it,
   costed on the planned lengths, against the best tour on the planned lengths (%).
+* `planned_lengths`: the truth these are scored against, from experience shards.
 """
 
 from __future__ import annotations
@@ -17,6 +18,12 @@ from scipy.stats import spearmanr
 from mgmm_jax.world.scene import Scene
 
 HALF_WIDTH = 0.45
+
+
+def planned_lengths(exps) -> np.ndarray:
+    """f64[E,K]: each environment's planned a -> b length per pair, NaN where the pair has
+    no experience (the truth `spearman_median` and `tour_regret` are scored against)."""
+    return np.stack([np.where(x.ok, x.length, np.nan) for x in exps]).astype(np.float64)
 
 
 def spearman_median(pred: np.ndarray, true: np.ndarray) -> float:

@@ -383,7 +383,7 @@ class Memory:
         if checked:
             kq = n_c if candidates is None else min(max(kk, int(candidates)), n_c)
         else:
-            n_comb = int(how[4:]) if how.startswith("mean") and how[4:].isdigit() else kk
+            n_comb = int(how[4:] or kk) if _is_mean(how) else kk
             kq = min(max(kk, n_comb, int(rerank)), n_c)
         geom = scene_geometry(scene, self.raster)
         params, cents, cvalid = self._dev()
@@ -435,12 +435,15 @@ DETOURS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 DETOUR_FOLDS = 5
 
 
-def _detour_scores(mem: Memory, exps, folds: int, detours) -> dict | None:
-    """{detour: cross-validated Spearman median} (`choose_detour`); None when there are
-    fewer than 2 * `folds` environments with experiences."""
-    from mgmm_jax.memory.metrics import spearman_median
+def _with_experiences(exps) -> list:
+    return [x for x in exps if x.ok.any()]
 
-    exps = [x for x in exps if x.ok.any()]
+
+def _detour_scores(mem: Memory, exps, folds: int, detours) -> dict | None:
+    """{detour: cross-validated Spearman median} (`choose_detour`) over `exps` (environments
+    with experiences); None when there are fewer than 2 * `folds` of them."""
+    from mgmm_jax.memory.metrics import planned_lengths, spearman_median
+
     if folds < 2 or len(exps) < 2 * folds:
         return None
     ok = np.stack([x.ok for x in exps])  # E,K
@@ -451,7 +454,7 @@ def _detour_scores(mem: Memory, exps, folds: int, detours) -> dict | None:
         own = np.flatnonzero(ok[:, k])[:n_c]
         env[k, :len(own)] = own
     fold = np.arange(len(exps)) * folds // len(exps)
-    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps])
+    truth = planned_lengths(exps)
     pr = mem.pairs
     pred = {d: np.zeros(truth.shape) for d in detours}
     for f in range(folds):
@@ -476,15 +479,15 @@ def choose_detour(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOURS,
     Returns the best detour (ties: the smaller); `mem.detour` when there are fewer than
     2 * `folds` environments with experiences.
     """
+    exps = _with_experiences(exps)
     scores = _detour_scores(mem, exps, folds, detours)
-    return mem.detour if scores is None else _best_detour(scores, exps, folds, log)
+    return mem.detour if scores is None else _best_detour(scores, len(exps), folds, log)
 
 
-def _best_detour(scores: dict, exps, folds: int, log) -> float:
+def _best_detour(scores: dict, n_env: int, folds: int, log) -> float:
     """The best-scoring detour (ties: the smaller), logged with every score."""
     best = max(scores, key=lambda d: (scores[d], -d))
     if log:
-        n_env = len([x for x in exps if x.ok.any()])
         log(f"detour: {best:g} (Spearman over {n_env} training environments, {folds} folds "
             "each against a library of the others: "
             + ", ".join(f"{d:g}: {v:.3f}" for d, v in scores.items()) + ")")
@@ -509,18 +512,18 @@ def choose_distances(mem: Memory, exps, folds: int = DETOUR_FOLDS, detours=DETOU
     geodesic learns nothing from them, so it needs no folds), else "verified". With fewer
     than 2 * `folds` environments: (mem.combine, mem.detour).
     """
-    from mgmm_jax.memory.metrics import spearman_median
+    from mgmm_jax.memory.metrics import planned_lengths, spearman_median
     from mgmm_jax.world.sdf import scene_sdf
 
+    exps = _with_experiences(exps)
     scores = _detour_scores(mem, exps, folds, detours)
     if scores is None:
         return mem.combine, mem.detour
-    best = _best_detour(scores, exps, folds, log)
+    best = _best_detour(scores, len(exps), folds, log)
     if len(mem.points) > GEODESIC_AUTO_POINTS:
         return "verified", best
-    exps = [x for x in exps if x.ok.any()]
     pr = mem.pairs
-    truth = np.stack([np.where(x.ok, x.length, np.nan) for x in exps])
+    truth = planned_lengths(exps)
     geo = np.stack([geodesic_distances(scene_sdf(x.scene), mem.points, mem.geodesic)
                     [pr[:, 0], pr[:, 1]] for x in exps])
     g = spearman_median(np.where(np.isfinite(geo), geo, 1e3), truth)  # unconnected: last
