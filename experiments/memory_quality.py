@@ -57,9 +57,9 @@ def main(argv=None) -> int:
         centroids,
         cluster_labels,
         prepare,
-        resample,
         train,
     )
+    from mgmm_jax.world.polyline import resample
     from mgmm_jax.world.sdf import scene_sdf
 
     if argv is None:

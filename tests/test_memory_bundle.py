@@ -61,7 +61,7 @@ def _blocked_reference(scene, mem, xy):
     window, computed with numpy from the scene's fine occupancy."""
     from mgmm_jax.memory.raster import fine_occupancy, identity_moves, scene_geometry
     from mgmm_jax.memory.retrieval import CHECK_SPACING
-    from mgmm_jax.memory.training import resample
+    from mgmm_jax.world.polyline import resample
 
     geom = scene_geometry(scene, mem.raster)
     fine = mem.raster.fine

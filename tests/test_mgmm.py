@@ -21,7 +21,6 @@ from mgmm_jax.memory.guide import (
     CELLS,
     MapConfig,
     MemoryGuide,
-    _resample_with_heading,
     motion_map,
     resolve_memory,
     scene_cell,
@@ -29,6 +28,7 @@ from mgmm_jax.memory.guide import (
 from mgmm_jax.planners import MgmmConfig
 from mgmm_jax.planning.solution import verify
 from mgmm_jax.world.families import make_family
+from mgmm_jax.world.polyline import resample_with_heading
 from mgmm_jax.world.scene import Box, Scene, scene_from_json
 from mgmm_jax.world.sdf import certified_valid, scene_sdf
 
@@ -78,7 +78,7 @@ def test_motion_map_connects_every_pair(memory, held_out):
         line = np.linalg.norm(pts[1:, None] - pts[None, 1:], axis=-1)
         assert np.all(mmap.costs >= line - 1e-6)
         # the map's vertices lie near the retrieved paths, not all over the scene
-        paths = np.concatenate([_resample_with_heading(p, 0.1)[0]
+        paths = np.concatenate([resample_with_heading(p, 0.1)[0]
                                 for i in range(4) for j in range(4) if i != j
                                 for p in pred.paths(i, j)[: MapConfig().paths]])
         d = np.linalg.norm(rm.xy[:, None] - paths[None], axis=-1).min(axis=1)
@@ -107,7 +107,7 @@ def test_stand_in_path_where_the_map_is_cut(memory, held_out):
     assert set(mmap.cut) == want
     assert len(mmap.stand_ins) == len(want)
     for (i, j), line in zip(mmap.cut, mmap.stand_ins):
-        top = _resample_with_heading(pred.paths(order[i], order[j])[0], 0.05)[0]
+        top = resample_with_heading(pred.paths(order[i], order[j])[0], 0.05)[0]
         # the stand-in is the retrieved path, resampled
         d = np.linalg.norm(line[:, None] - top[None], axis=-1).min(axis=1)
         assert d.max() < 0.05

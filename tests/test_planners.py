@@ -24,6 +24,7 @@ from mgmm_jax.planning.rrt import RRTConfig
 from mgmm_jax.planning.search import SearchConfig, grouped_search
 from mgmm_jax.planning.solution import load_solution, verify
 from mgmm_jax.planning.tree import MotionTree
+from mgmm_jax.world.polyline import arc_lengths
 from mgmm_jax.world.scene import scene_from_json
 from mgmm_jax.world.sdf import scene_sdf
 
@@ -271,7 +272,6 @@ def test_roadmap_guide_waypoints_match_a_path_walk(maze_scene):
     for v in np.random.default_rng(1).choice(len(rm.xy), 100):
         for goal in range(maze_scene.n_goals):
             path = rm.path(int(v), goal)
-            along = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(rm.xy[path], axis=0),
-                                                                   axis=1))])
+            along = arc_lengths(rm.xy[path])
             want = path[min(int(np.searchsorted(along, 3.0)), len(path) - 1)]
             np.testing.assert_array_equal(guide.waypoint(int(v), goal), rm.xy[want])

@@ -13,10 +13,10 @@ from test_search import StraightLineGuide, _solution
 import mgmm_jax as mg
 from mgmm_jax.memory.guide import _clear_paths
 from mgmm_jax.planning.extend import device_key
-from mgmm_jax.planning.roadmap import resample_legs
 from mgmm_jax.planning.search import SearchConfig, grouped_search
 from mgmm_jax.planning.solution import verify
 from mgmm_jax.planning.steer import MAX_GOALS, SteerConfig, pad_goals, track_batch
+from mgmm_jax.world.polyline import resample_legs
 from mgmm_jax.world.scene import Box
 from mgmm_jax.world.sdf import certified_valid, scene_sdf
 

@@ -95,6 +95,7 @@ from mgmm_jax.planning.steer import (
 )
 from mgmm_jax.robots.models import Robot, make_robot
 from mgmm_jax.world.exact import is_valid_exact
+from mgmm_jax.world.polyline import arc_lengths, resample
 from mgmm_jax.world.scene import Scene, load_scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid, certify, pad_pow2, scene_sdf, sdf_lookup
 
@@ -261,16 +262,6 @@ def _goal_squares(scene: Scene, points: np.ndarray) -> np.ndarray:
     return np.concatenate([points, np.broadcast_to(half, points.shape)], axis=1)
 
 
-def _resample(xy: np.ndarray, spacing: float) -> np.ndarray:
-    """f64[n,2]: points every `spacing` metres along the polyline xy (ends included)."""
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        return xy[:1].copy()
-    t = np.linspace(0.0, s[-1], max(int(np.ceil(s[-1] / spacing)) + 1, 2))
-    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1)
-
-
 def _bucket(n: int) -> int:
     """Padded batch of n pairs: a power of two >= 16 (12, 72, 240 pairs: 16, 128, 256)."""
     return max(16, 1 << max(n - 1, 0).bit_length())
@@ -306,7 +297,7 @@ def _start_states(sdf: SdfGrid, scene: Scene, robot: Robot, xy: np.ndarray,
 def _facing(line: np.ndarray, ahead: float = 1.5, spacing: float = 0.5) -> np.ndarray:
     """f64[2]: the point `ahead` m along the polyline (its end when shorter), which a car at
     rest at the line's start is set to face."""
-    pts = _resample(line, spacing)
+    pts = resample(line, spacing)
     return pts[min(int(round(ahead / spacing)), len(pts) - 1)]
 
 
@@ -411,7 +402,7 @@ def rollout(sdf: SdfGrid, robot: Robot, starts: np.ndarray, lines: list, goal_in
     """
     rng = np.random.default_rng(0) if rng is None else rng
     m = len(starts)
-    pts = [_resample(np.asarray(ln, np.float64), cfg.spacing) for ln in lines]
+    pts = [resample(ln, cfg.spacing) for ln in lines]
     n_pts = np.array([len(p) for p in pts])
     padded = np.stack([np.concatenate([p, np.repeat(p[-1:], n_pts.max() - len(p), 0)])
                        for p in pts])  # [M, N, 2]
@@ -607,7 +598,7 @@ def _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, starts
     plans = []
     for i in left:
         a = int(pairs[i, 0])
-        pts = _resample(np.asarray(lines[i], np.float64), cfg.spacing)
+        pts = resample(lines[i], cfg.spacing)
         tree = cKDTree(pts)
         best = (int(round(cfg.prefix_gain / cfg.spacing)) - 1, None, 0)
         for j in np.flatnonzero((pairs[:, 0] == a) & (method != METHOD_FAILED)
@@ -616,7 +607,7 @@ def _continue_pairs(scene, sdf, robot, left, pairs, lines, trajs, method, starts
             d, idx = tree.query(xy)
             # Near the path, and no detour to get there (the prefix at most `prefix_detour`
             # times the path's length to that point, plus 2 m).
-            walked = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+            walked = arc_lengths(xy)
             idx = np.where((d <= cfg.prefix_tol)
                            & (walked <= cfg.prefix_detour * idx * cfg.spacing + 2.0), idx, -1)
             t = int(idx.argmax())
@@ -702,7 +693,7 @@ def taut_line(sdf_host: SdfGrid, xy: np.ndarray, clear: float, reach: float,
     every `probe` m; `sdf_host` with numpy leaves). Where no such segment leaves a point
     (a start or goal closer than `clear` to an obstacle), the path's own next point is kept.
     The ends stay where they are."""
-    pts = _resample(np.asarray(xy, np.float64), spacing)
+    pts = resample(xy, spacing)
     n = len(pts)
     if n <= 2:
         return pts

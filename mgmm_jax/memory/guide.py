@@ -55,6 +55,7 @@ from mgmm_jax.planning.roadmap import (
     segments_clear,
 )
 from mgmm_jax.robots.models import Robot
+from mgmm_jax.world.polyline import resample_many, resample_with_heading
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid
 
@@ -270,59 +271,6 @@ def resolve_memory(scene: Scene, memory=None) -> Memory:
     return _load_cached(path)
 
 
-def _resample_with_heading(xy: np.ndarray, spacing: float):
-    """(f64[n,2] points every `spacing` m along the polyline, f64[n] its heading there)."""
-    xy = np.asarray(xy, np.float64)
-    seg = np.diff(xy, axis=0)
-    ln = np.linalg.norm(seg, axis=1)
-    keep = ln > 1e-9
-    if not keep.any():
-        return xy[:1], np.zeros(1)
-    seg, ln = seg[keep], ln[keep]
-    xy = np.concatenate([xy[:1], xy[1:][keep]])
-    s = np.concatenate([[0.0], np.cumsum(ln)])
-    t = np.arange(0.0, s[-1] + 1e-9, spacing)
-    idx = np.clip(np.searchsorted(s, t, side="right") - 1, 0, len(seg) - 1)
-    frac = ((t - s[idx]) / ln[idx])[:, None]
-    return xy[idx] + frac * seg[idx], np.arctan2(seg[idx, 1], seg[idx, 0])
-
-
-def _resample_many(paths: list, step: float, owners: bool = False):
-    """(f64[n,2] points every `step` m along each polyline, from its start; f64[n] the
-    heading of the segment each lies on; with `owners`, i64[n] the index in `paths` of the
-    polyline each lies on), all polylines at once (polylines of < 2 points give none)."""
-    index = np.array([k for k, p in enumerate(paths) if len(p) >= 2], np.int64)
-    paths = [np.asarray(paths[k], np.float64).reshape(-1, 2) for k in index]
-    if not paths:
-        empty = (np.zeros((0, 2)), np.zeros(0))
-        return (*empty, np.zeros(0, np.int64)) if owners else empty
-    xy = np.concatenate(paths)
-    pid = np.repeat(np.arange(len(paths)), [len(p) for p in paths])
-    a, b = xy[:-1], xy[1:]
-    seg = b - a
-    ln = np.linalg.norm(seg, axis=1)
-    keep = (pid[:-1] == pid[1:]) & (ln > 1e-9)
-    a, seg, ln, spid = a[keep], seg[keep], ln[keep], pid[:-1][keep]
-    if len(ln) == 0:
-        empty = (np.zeros((0, 2)), np.zeros(0))
-        return (*empty, np.zeros(0, np.int64)) if owners else empty
-    cum = np.concatenate([[0.0], np.cumsum(ln)])  # global arclength at each segment start
-    n_paths = len(paths)
-    first = np.searchsorted(spid, np.arange(n_paths), side="left")
-    last = np.searchsorted(spid, np.arange(n_paths), side="right") - 1
-    has = last >= first
-    total = np.zeros(n_paths)
-    total[has] = cum[last[has] + 1] - cum[first[has]]
-    counts = np.where(has, np.floor(total / step + 1e-9).astype(np.int64) + 1, 0)
-    owner = np.repeat(np.arange(n_paths), counts)
-    local = (np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)) * step
-    g = cum[first[owner]] + local
-    idx = np.clip(np.searchsorted(cum, g, side="right") - 1, first[owner], last[owner])
-    frac = np.clip((g - cum[idx]) / ln[idx], 0.0, 1.0)[:, None]
-    out = a[idx] + frac * seg[idx], np.arctan2(seg[idx, 1], seg[idx, 0])
-    return (*out, index[owner]) if owners else out
-
-
 def _needed_pairs(n_points: int) -> np.ndarray:
     """i64[M,2] scene-point pairs (i, j) the tours use: start -> goal, goal -> goal."""
     i, j = np.meshgrid(np.arange(n_points), np.arange(1, n_points), indexing="ij")
@@ -336,7 +284,7 @@ def _tries(robot: Robot, paths: list, rng: np.random.Generator, cfg: MapConfig) 
     # Every `every`-th point of each path resampled every `spacing` m, one per square of
     # that side (the paths of a scene's pairs share corridors: at 16 points, 480 paths).
     step = cfg.spacing * cfg.every
-    pts, hd = _resample_many(paths, step)
+    pts, hd, _ = resample_many(paths, step)
     if cfg.dedupe > 0 and len(paths) > cfg.dedupe_paths and len(pts):
         key = np.floor(pts / cfg.dedupe).astype(np.int64)
         _, first = np.unique(key[:, 0] * 1_000_003 + key[:, 1], return_index=True)
@@ -452,7 +400,7 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
             cand = pred.paths(order[i], order[j])
             line = cand[0] if cand else np.stack([scene_points(scene)[i],
                                                   scene_points(scene)[j]])
-            p, _ = _resample_with_heading(line, cfg.stand_in_step)
+            p, _ = resample_with_heading(line, cfg.stand_in_step)
             inner = p[1:]
             if len(inner) and np.linalg.norm(inner[-1] - line[-1]) < 0.5 * cfg.stand_in_step:
                 inner = inner[:-1]
@@ -490,7 +438,7 @@ def _clear_paths(sdf: SdfGrid, robot: Robot, paths: dict, cfg: MapConfig = MapCo
     if not paths:
         return {}
     keys = list(paths)
-    pts, _, owner = _resample_many([paths[k] for k in keys], 1.0, owners=True)
+    pts, _, owner = resample_many([paths[k] for k in keys], 1.0)
     ends = np.concatenate([np.asarray(paths[k], np.float64).reshape(-1, 2)[-1:] for k in keys])
     pts = np.concatenate([pts, ends])  # each polyline's last point closes it
     owner = np.concatenate([owner, np.arange(len(keys))])

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import spearmanr
 
+from mgmm_jax.world.polyline import resample
 from mgmm_jax.world.scene import Scene
 
 HALF_WIDTH = 0.45
@@ -42,7 +43,6 @@ def spearman_median(pred: np.ndarray, true: np.ndarray) -> float:
 def clear_share(scene: Scene, xy: np.ndarray, clear: float = HALF_WIDTH,
                 spacing: float = 0.1, sdf=None) -> float:
     """Share of the polyline's length whose points are >= clear m from every obstacle."""
-    from mgmm_jax.memory.training import resample
     from mgmm_jax.world.sdf import scene_sdf, sdf_lookup
 
     xy = np.asarray(xy, np.float64).reshape(-1, 2)
@@ -61,7 +61,6 @@ def clear_share(scene: Scene, xy: np.ndarray, clear: float = HALF_WIDTH,
 def clear_shares(scene: Scene, polylines, clear: float = HALF_WIDTH, spacing: float = 0.1,
                  sdf=None) -> np.ndarray:
     """f64[n] `clear_share` of many polylines in one SDF lookup (NaN for fewer than 2 points)."""
-    from mgmm_jax.memory.training import resample
     from mgmm_jax.world.sdf import scene_sdf, sdf_lookup
 
     sdf = sdf if sdf is not None else scene_sdf(scene)

@@ -38,6 +38,7 @@ from mgmm_jax.memory.dataset import POINT_TOL, cell_pairs
 from mgmm_jax.memory.encoder import EncoderConfig, encode
 from mgmm_jax.memory.raster import RasterConfig, rasterize, scene_geometry
 from mgmm_jax.planning.geodesic import GeodesicConfig, geodesic_distances
+from mgmm_jax.world.polyline import resample
 from mgmm_jax.world.scene import Scene
 
 
@@ -339,8 +340,6 @@ class Memory:
         straight segment (f32[K,M,2], bool[K,M]), and the cluster lengths f32[K,C] (0 for
         padding), on the device."""
         if getattr(self, "_check", None) is None:
-            from mgmm_jax.memory.training import resample
-
             k, c = self.cvalid.shape
             res = [resample(self.path(i, j), CHECK_SPACING) if self.cvalid[i, j]
                    else np.zeros((0, 2)) for i in range(k) for j in range(c)]

@@ -31,6 +31,7 @@ from mgmm_jax import pytree
 from mgmm_jax.memory.augment import AugmentConfig, batch_variants, env_variants
 from mgmm_jax.memory.encoder import EncoderConfig, encode, init_params
 from mgmm_jax.memory.raster import RasterConfig, SceneGeom, stack_geometries
+from mgmm_jax.world.polyline import at_fractions, resample
 
 MERGE = 1.0  # m, mean distance under which two experiences' paths are one cluster
 SHAPE_POINTS = 16
@@ -85,26 +86,6 @@ class TrainData:
 # --------------------------------------------------------------------------- host preparation
 
 
-def resample(xy: np.ndarray, spacing: float) -> np.ndarray:
-    """f64[n,2] points every <= spacing metres along a polyline (ends kept)."""
-    xy = np.asarray(xy, np.float64).reshape(-1, 2)
-    if len(xy) < 2:
-        return xy.copy()
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    if s[-1] <= 0:
-        return xy[:1].copy()
-    t = np.linspace(0.0, s[-1], max(int(np.ceil(s[-1] / spacing)) + 1, 2))
-    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1)
-
-
-def path_shape(xy: np.ndarray, n: int = SHAPE_POINTS) -> np.ndarray:
-    """f64[n,2] a path at n evenly spaced fractions of its length."""
-    xy = np.asarray(xy, np.float64).reshape(-1, 2)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    t = np.linspace(0.0, max(s[-1], 1e-9), n)
-    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1)
-
-
 def cluster_labels(exps, merge: float = MERGE) -> np.ndarray:
     """i32[E,K] cluster of each experience within its pair (-1 where not ok)."""
     e, k = len(exps), len(exps[0].ok)
@@ -113,7 +94,7 @@ def cluster_labels(exps, merge: float = MERGE) -> np.ndarray:
         idx = [i for i in range(e) if exps[i].ok[j] and len(exps[i].paths[j]) >= 1]
         if not idx:
             continue
-        shapes = np.stack([path_shape(exps[i].paths[j]) for i in idx])
+        shapes = np.stack([at_fractions(exps[i].paths[j], SHAPE_POINTS) for i in idx])
         d = np.linalg.norm(shapes[:, None] - shapes[None], axis=-1).mean(-1)
         a, b = np.nonzero(d < merge)
         _, lab = connected_components(coo_matrix((np.ones(len(a)), (a, b)),

@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 from mgmm_jax import aot
 from mgmm_jax.planning.extend import check_deadline
 from mgmm_jax.robots.models import Robot
+from mgmm_jax.world.polyline import resample_legs
 from mgmm_jax.world.scene import Scene
 from mgmm_jax.world.sdf import SdfGrid, certified_valid, map_rows, pad_pow2, sdf_lookup
 
@@ -316,21 +317,3 @@ class RoadmapGuide:
         if not np.isfinite(rm.dist[goal, v]):
             return None
         return rm.xy[rm.path(v, goal)]
-
-
-def resample_legs(legs: list, spacing: float):
-    """Polylines joined end to start, resampled every `spacing` m per leg (each leg's last
-    point kept exactly): (f64[n,2], i64[len(legs)] the index of each leg's last point)."""
-    out, ends = [np.asarray(legs[0][0], np.float64)[None]], []
-    n = 1
-    for leg in legs:
-        leg = np.asarray(leg, np.float64).reshape(-1, 2)
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(leg, axis=0), axis=1))])
-        if s[-1] > 1e-9:
-            t = np.append(np.arange(spacing, s[-1] - 0.5 * spacing, spacing), s[-1])
-            pts = np.stack([np.interp(t, s, leg[:, 0]), np.interp(t, s, leg[:, 1])], axis=1)
-            out.append(pts)
-            n += len(pts)
-        ends.append(n - 1)
-    return np.concatenate(out), np.asarray(ends, np.int64)
-
