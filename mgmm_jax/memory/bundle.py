@@ -7,7 +7,8 @@ cluster validity, lengths, and the paths (xy quantized to uint16, with offsets),
 sha256 of every other entry (name, dtype, shape, bytes, in name order). Loading refuses, with
 an MgmmError naming the file and the reason: a missing, empty, truncated or corrupted file
 (the zip CRC or the checksum), another format, a newer version, or missing entries.
-Writing is atomic (`mgmm_jax.atomic`).
+Writing is atomic (`mgmm_jax.atomic`). Reading imports no Flax (planning with a memory
+does not need it); writing does (the versions it records).
 """
 
 from __future__ import annotations
@@ -19,12 +20,11 @@ import zipfile
 from pathlib import Path
 
 import numpy as np
-from flax import traverse_util
 
 from mgmm_jax.atomic import write_bytes_atomic
 from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import parse_cell
-from mgmm_jax.memory.encoder import EncoderConfig
+from mgmm_jax.memory.encoder_config import EncoderConfig
 from mgmm_jax.memory.raster import RasterConfig
 from mgmm_jax.memory.retrieval import DETOUR, Memory
 from mgmm_jax.planning.geodesic import GeodesicConfig
@@ -80,8 +80,23 @@ def _versions() -> dict:
             "optax": optax.__version__, "numpy": np.__version__}
 
 
+def _unflatten(flat: dict) -> dict:
+    """{"a/b/c": x} -> {"a": {"b": {"c": x}}} (flax's `traverse_util.unflatten_dict(...,
+    sep="/")`, without importing Flax)."""
+    out: dict = {}
+    for name, leaf in flat.items():
+        *head, last = name.split("/")
+        node = out
+        for part in head:
+            node = node.setdefault(part, {})
+        node[last] = leaf
+    return out
+
+
 def memory_arrays(mem: Memory) -> dict:
     """The bundle's entries (name -> numpy array), checksum included."""
+    from flax import traverse_util
+
     meta = {"cell": mem.cell, "robot": mem.robot, "latent": mem.latent,
             "encoder": {"kind": mem.encoder.kind, "latent": mem.encoder.latent,
                         "channels": list(mem.encoder.channels), "proj": mem.encoder.proj,
@@ -167,9 +182,8 @@ def load_memory(source) -> Memory:
                             hidden=int(e["hidden"]))
         rcfg = RasterConfig(fine=int(r["fine"]), image=int(r["image"]),
                             spacing=float(r["spacing"]))
-        params = traverse_util.unflatten_dict(
-            {n[len("param/"):]: arrays[n].astype(np.float32)
-             for n in arrays if n.startswith("param/")}, sep="/")
+        params = _unflatten({n[len("param/"):]: arrays[n].astype(np.float32)
+                             for n in arrays if n.startswith("param/")})
         mem = Memory(cell=str(meta["cell"]), points=arrays["points"].astype(np.float64),
                      robot=str(meta["robot"]), encoder=enc, raster=rcfg, params=params,
                      centroids=arrays["centroids"].astype(np.float32),

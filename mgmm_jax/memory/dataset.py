@@ -60,6 +60,18 @@ def cell_pairs(n_points: int) -> np.ndarray:
     return np.stack([a[keep], b[keep]], axis=1).astype(np.int64)
 
 
+def resample(xy: np.ndarray, spacing: float) -> np.ndarray:
+    """f64[n,2] points every <= spacing metres along a polyline (ends kept)."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    if len(xy) < 2:
+        return xy.copy()
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    if s[-1] <= 0:
+        return xy[:1].copy()
+    t = np.linspace(0.0, s[-1], max(int(np.ceil(s[-1] / spacing)) + 1, 2))
+    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1)
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvExperiences:
     """Every ordered pair's planned path in one environment of a cell.

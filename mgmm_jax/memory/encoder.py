@@ -9,39 +9,18 @@ Two layouts, both giving latents f32[K,B,D] for K pairs and B images:
 * ``stacked``: the seed's layout, K independent encoders (trunk + dense) whose parameter
   pytrees are stacked and applied with `jax.vmap` over the parameters; every pair runs
   its own CNN on every image (K times the convolution work).
+
+`EncoderConfig` lives in `encoder_config` (no Flax: planning with a memory reads it) and is
+imported here too.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-KINDS = ("shared", "stacked")
-
-
-@dataclasses.dataclass(frozen=True)
-class EncoderConfig:
-    """Attributes:
-        kind: "shared" or "stacked".
-        latent: D, size of each pair's latent space.
-        channels: conv channels of the trunk.
-        proj: width of the shared projection (shared kind).
-        hidden: width of each pair's head (shared kind; 16 keeps a 240-pair bundle under
-            5 MB: 0.62 M head parameters in float16).
-    """
-
-    kind: str = "shared"
-    latent: int = 30
-    channels: tuple = (8, 16, 32)
-    proj: int = 128
-    hidden: int = 16
-
-    def __post_init__(self):
-        if self.kind not in KINDS:
-            raise ValueError(f"EncoderConfig: kind {self.kind!r}, expected one of {KINDS}")
+from mgmm_jax.memory.encoder_config import KINDS, EncoderConfig  # noqa: F401 (their home)
 
 
 class Trunk(nn.Module):

@@ -29,6 +29,7 @@ from scipy.sparse.csgraph import connected_components
 
 from mgmm_jax import pytree
 from mgmm_jax.memory.augment import AugmentConfig, batch_variants, env_variants
+from mgmm_jax.memory.dataset import resample
 from mgmm_jax.memory.encoder import EncoderConfig, encode, init_params
 from mgmm_jax.memory.raster import RasterConfig, SceneGeom, stack_geometries
 
@@ -83,18 +84,6 @@ class TrainData:
 
 
 # --------------------------------------------------------------------------- host preparation
-
-
-def resample(xy: np.ndarray, spacing: float) -> np.ndarray:
-    """f64[n,2] points every <= spacing metres along a polyline (ends kept)."""
-    xy = np.asarray(xy, np.float64).reshape(-1, 2)
-    if len(xy) < 2:
-        return xy.copy()
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    if s[-1] <= 0:
-        return xy[:1].copy()
-    t = np.linspace(0.0, s[-1], max(int(np.ceil(s[-1] / spacing)) + 1, 2))
-    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], axis=1)
 
 
 def path_shape(xy: np.ndarray, n: int = SHAPE_POINTS) -> np.ndarray:
