@@ -53,7 +53,8 @@ and counters: iterations, tree_size, extensions, groups (DROMOS, MGMM), rescues 
 MGMM), goals_done (SequentialRRT), roadmap_edges, verify_exact_checks; MGMM: map_vertices,
 map_edges (checked edges kept), map_samples (positions tried), map_filled (uniform samples
 added where the map around the retrieved paths was cut), map_cut (pairs the map still did
-not connect, whose retrieved path stood in), memory_cell.
+not connect, whose retrieved path stood in), memory_cell, memory_retrieval
+(`MgmmConfig.retrieval`).
 """
 
 from __future__ import annotations
@@ -124,7 +125,16 @@ class MgmmConfig:
     the scene's cell), the retrieved paths per pair (k), the motion map, the guide's
     waypoint lookahead (m) and the grouped search (DROMOS's, with tour rollouts along the
     retrieved paths: `MGMM_SEARCH`); `fallback`: the uniform roadmap (DROMOS's) the search
-    switches to after `search.fallback_after` fruitless rescues (None: never)."""
+    switches to after `search.fallback_after` fruitless rescues (None: never).
+
+    `retrieval` (`memory.retrieval.RETRIEVALS`): how the memory finds each pair's paths.
+    "check-all" (the default): every stored path checked in the scene, no encoder (Flax is
+    not imported); "learned": the encoder proposes `candidates` clusters per pair and only
+    those are checked; "paper": the seed's pipeline, the encoder's nearest clusters with
+    nothing checked, distances the mean of the top 5 lengths, the map sampled around each
+    pair's top-1 path only and the tours run on the predicted distances
+    (`memory.guide.map_config`: `map.paths` and `map.costs` are then not read).
+    """
 
     memory: object = None
     k: int = 5
@@ -132,6 +142,17 @@ class MgmmConfig:
     search: SearchConfig = MGMM_SEARCH
     lookahead: float = 5.0
     fallback: RoadmapConfig | None = RoadmapConfig()  # noqa: RUF009 (frozen)
+    retrieval: str = "check-all"
+    candidates: int = 8  # `memory.retrieval.LEARNED_CANDIDATES`
+
+    def __post_init__(self):
+        from mgmm_jax.memory.retrieval import check_retrieval
+
+        check_retrieval(self.retrieval, "MgmmConfig")
+        if (isinstance(self.candidates, bool) or not isinstance(self.candidates, numbers.Integral)
+                or self.candidates < 1):
+            raise MgmmError(f"MgmmConfig: candidates must be an integer >= 1, not "
+                            f"{self.candidates!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,7 +244,8 @@ def _mgmm(scene, sdf, robot, start, seed, deadline, config: MgmmConfig) -> Plann
     memory = resolve_memory(scene, config.memory)
     try:
         mmap = predict_and_map(scene, sdf, robot, memory, config.k,
-                               stream_rng(seed, "roadmap"), config.map, deadline, stats)
+                               stream_rng(seed, "roadmap"), config.map, deadline, stats,
+                               config.retrieval, config.candidates)
         t = time.perf_counter()
         guide = MemoryGuide(mmap, config.lookahead, deadline)
         stats["time_guide"] = time.perf_counter() - t

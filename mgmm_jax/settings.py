@@ -80,15 +80,17 @@ def apply_settings(config, assignments):
         if name not in known:
             raise MgmmError(f"setting {name!r}: unknown for {type(config).__name__}; known: "
                             f"{', '.join(known)}")
-        config = _replace(config, name.split("."), _parse(name, text, known[name]))
+        config = _replace(config, name.split("."), _parse(name, text, known[name]), name)
     return config
 
 
-def _replace(config, path: list[str], value):
+def _replace(config, path: list[str], value, name: str):
+    """`config` with the field at `path` set to `value`; a value the config (or a nested one)
+    refuses in its checks (`__post_init__`) is an MgmmError naming the whole dotted `name`."""
     head, *rest = path
     if rest:
-        value = _replace(getattr(config, head), rest, value)
+        value = _replace(getattr(config, head), rest, value, name)
     try:
         return dataclasses.replace(config, **{head: value})
-    except (TypeError, ValueError) as exc:
-        raise MgmmError(f"setting {'.'.join(path)}={value!r}: {exc}") from None
+    except (TypeError, ValueError) as exc:  # MgmmError included (a ValueError)
+        raise MgmmError(f"setting {name}={value!r}: {exc}") from None

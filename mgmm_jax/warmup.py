@@ -233,10 +233,13 @@ def _warm_one(scene, robot, planner: str, config) -> None:
 
 
 def _warm_memory(scene, config) -> None:
-    """The memory's retrieval at this scene's padded shapes (on a copy of the scene)."""
-    from mgmm_jax.memory.guide import MAP_COMBINE
+    """The memory's retrieval as the plan calls it (`guide.map_prediction`: the config's
+    retrieval mode, k and candidates) at this scene's padded shapes (on a copy of the
+    scene)."""
+    from mgmm_jax.memory.guide import map_prediction
 
-    config.memory.predict(replace(scene), k=config.k, combine=MAP_COMBINE)
+    map_prediction(replace(scene), config.memory, config.k, config.retrieval,
+                   config.candidates)
 
 
 def warm_kernels(robot="car", planners=("dromos", "sequential-rrt"), scene=None,
@@ -338,9 +341,9 @@ def prepare_plan(scene, robot, planner: str, config) -> float:
     """Compile, before a plan's clock starts, the kernels `plan(scene, robot, planner,
     config=config)` will call (`_warm_one`), unless this process already did for the same
     `shape_key`, and for MGMM the memory's retrieval (`_warm_memory`), unless it did for the
-    same Memory object, k and obstacle padding. Turns JAX's persistent
-    compilation cache on first (`mgmm_jax.cache`), so that another process reads the
-    kernels instead of compiling them. Returns the seconds spent (0.0 when nothing was to
+    same Memory object, k, retrieval mode, candidates and obstacle padding. Turns JAX's
+    persistent compilation cache on first (`mgmm_jax.cache`), so that another process reads
+    the kernels instead of compiling them. Returns the seconds spent (0.0 when nothing was to
     do); a first compile longer than SLOW_COMPILE_S is announced by a log warning.
 
     `config` must hold the resolved Memory for "mgmm" (`plan` resolves it first).
@@ -360,7 +363,7 @@ def prepare_plan(scene, robot, planner: str, config) -> float:
         # The retrieval's shapes follow the memory and the scene's padded obstacles, and its
         # device arrays are made once per Memory object: the keys are kept on the memory.
         done = vars(memory).setdefault("_prepared_keys", set())
-        mkey = (_GENERATION[0], key[:3], config.k,
+        mkey = (_GENERATION[0], key[:3], config.k, config.retrieval, config.candidates,
                 geometry_sizes([scene_geometry(scene, memory.raster)]))
         if mkey not in done:
             todo.append((done, mkey, _warm_memory, (scene, config)))

@@ -25,9 +25,11 @@ The motion map (`motion_map`):
    memory's predicted distance instead of the map's.
 
 The cost table (`MotionMap.costs`, the tours' input) is the map's shortest distance where
-the map connects a pair and the predicted distance where it does not. `MemoryGuide` is a
-`RoadmapGuide` over the map (waypoints `lookahead` m ahead along the map's path, which
-runs along the stand-in path where the map was cut) with that cost table.
+the map connects a pair and the predicted distance where it does not (`MapConfig.costs`
+"predicted": the predicted distance for every pair, as the seed's tours run; MGMM's
+retrieval "paper" sets it, `map_config`). `MemoryGuide` is a `RoadmapGuide` over the map
+(waypoints `lookahead` m ahead along the map's path, which runs along the stand-in path
+where the map was cut) with that cost table.
 
 Arrows point down: planners.py -> memory/ -> planning/.
 """
@@ -62,6 +64,7 @@ if TYPE_CHECKING:
     from mgmm_jax.memory.retrieval import Memory, Prediction
 
 CELLS = tuple(f"{f}-{p}" for f in ("random", "curve", "maze", "storage") for p in (4, 9, 16))
+MAP_COSTS = ("map", "predicted")  # `MapConfig.costs`
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +126,10 @@ class MapConfig:
             did (0 of 240, 20 per cell) and generated ones did in 4 of 240 (4-point
             cells); there, without the fill, the stand-in ran through a wall and the tree
             did not find random-4-gen-5001's way in 10 s (DROMOS: 0.14 s).
+        costs: the tours' distances (`MotionMap.costs`): "map", the map's shortest
+            distance where it connects a pair (the memory's prediction where it does not);
+            "predicted", the memory's predicted distance for every pair (the seed's with
+            retrieval "paper": the map guides the tree, the tours run on the prediction).
     """
 
     paths: int = 5
@@ -142,6 +149,12 @@ class MapConfig:
     fill: int = 1000
     dedupe: float = 1.0
     dedupe_paths: int = 100
+    costs: str = "map"
+
+    def __post_init__(self):
+        if self.costs not in MAP_COSTS:
+            raise MgmmError(f"MapConfig: costs {self.costs!r}, expected one of "
+                            f"{', '.join(MAP_COSTS)}")
 
 
 @dataclasses.dataclass
@@ -153,7 +166,7 @@ class MotionMap:
             points, then the start and the goals), with Dijkstra from every goal over the
             checked edges and the stand-in paths.
         costs: f64[G,G] goal i -> goal j: map distance, or the predicted distance where the
-            map has no path.
+            map has no path (`MapConfig.costs` "predicted": the predicted distance).
         start_costs: f64[G] start -> goal, the same way.
         cut: (i, j) scene-point pairs (0 = start, 1+g = goal g) the map did not connect
             (each unordered pair once), whose retrieved path stands in.
@@ -229,7 +242,7 @@ def given_memory(memory) -> Memory:
     Raises:
         MgmmError: no such file; the bundle is refused by `load_memory`.
     """
-    from mgmm_jax.memory.retrieval import Memory  # flax loads only when mgmm runs
+    from mgmm_jax.memory.retrieval import Memory  # jax loads only when mgmm runs
 
     if isinstance(memory, Memory):
         return memory
@@ -477,7 +490,8 @@ def motion_map(scene: Scene, sdf: SdfGrid, robot: Robot, pred: Prediction,
         rm = connect_roadmap(scene, sdf, robot, np.concatenate([verts, pts]), rcfg, deadline,
                              classes=classes, extra_edges=np.asarray(ee, np.int64),
                              extra_weights=np.asarray(ww))
-    costs = np.where(np.isfinite(table), table, predicted)
+    costs = (np.where(np.isfinite(table), table, predicted) if cfg.costs == "map"
+             else predicted)
     return MotionMap(roadmap=rm, costs=costs[1:, 1:].copy(), start_costs=costs[0, 1:].copy(),
                      cut=cut, stand_ins=stand_ins, map_vertices=len(verts), samples=tried,
                      checked_edges=checked, order=order, filled=filled, top=top)
@@ -543,25 +557,50 @@ class MemoryGuide(RoadmapGuide):
                                rm.xy[rm.goal_vertex[goal]][None]])
 
 
-# The distances the map takes from the memory (where the map is cut): "verified" whatever
-# the bundle's default. The tours run on the map's own distances; a bundle's "geodesic"
-# (better ranked, docs/benchmarks.md) would add ~30 ms to a 4-point plan of ~50-70 ms for the few pairs
-# the map cuts.
+# The distances the map takes from the memory (where the map is cut) with retrieval
+# "check-all" or "learned": "verified" whatever the bundle's default. The tours run on the
+# map's own distances; a bundle's "geodesic" (better ranked, docs/benchmarks.md) would add
+# ~30 ms to a 4-point plan of ~50-70 ms for the few pairs the map cuts. With "paper" the
+# distances are the seed's ("mean5", `retrieval.PAPER_COMBINE`) and the tours run on them.
 MAP_COMBINE = "verified"
+
+
+def map_prediction(scene: Scene, memory: Memory, k: int, retrieval: str = "check-all",
+                   candidates: int | None = None) -> Prediction:
+    """CallMMemory as MGMM calls it (and `warmup` compiles it): `memory.predict` with the
+    retrieval mode, k paths per pair, `candidates` for "learned" (None: the default 8), the
+    distances of `MAP_COMBINE` ("paper": its own, "mean5")."""
+    from mgmm_jax.memory.retrieval import check_retrieval
+
+    check_retrieval(retrieval, "MgmmConfig.retrieval")
+    return memory.predict(scene, k=k, retrieval=retrieval,
+                          combine=None if retrieval == "paper" else MAP_COMBINE,
+                          candidates=candidates if retrieval == "learned" else None)
+
+
+def map_config(cfg: MapConfig, retrieval: str) -> MapConfig:
+    """The motion map's settings for a retrieval mode: "paper" (the seed's pipeline) samples
+    around each pair's top-1 path only and its tours run on the predicted distances
+    (paths 1, costs "predicted"); the other modes take `cfg` as it is."""
+    if retrieval == "paper":
+        return dataclasses.replace(cfg, paths=1, min_paths=1, costs="predicted")
+    return cfg
 
 
 def predict_and_map(scene: Scene, sdf: SdfGrid, robot: Robot, memory: Memory, k: int,
                     rng: np.random.Generator, cfg: MapConfig, deadline: float | None,
-                    stats: dict) -> MotionMap:
-    """CallMMemory then GenerateMotionMap, timed into stats["time_memory"] / ["time_map"]."""
+                    stats: dict, retrieval: str = "check-all",
+                    candidates: int | None = None) -> MotionMap:
+    """CallMMemory then GenerateMotionMap, timed into stats["time_memory"] / ["time_map"]
+    (`map_prediction`, `map_config`: `retrieval` decides both)."""
     t = time.perf_counter()
-    pred = memory.predict(scene, k=k, combine=MAP_COMBINE)
+    pred = map_prediction(scene, memory, k, retrieval, candidates)
     stats["time_memory"] = time.perf_counter() - t
     check_deadline(deadline)
     t = time.perf_counter()
-    mmap = motion_map(scene, sdf, robot, pred, rng, cfg, deadline)
+    mmap = motion_map(scene, sdf, robot, pred, rng, map_config(cfg, retrieval), deadline)
     stats["time_map"] = time.perf_counter() - t
     stats.update(map_vertices=mmap.map_vertices, map_edges=mmap.checked_edges,
                  map_samples=mmap.samples, map_cut=len(mmap.cut), map_filled=mmap.filled,
-                 memory_cell=memory.cell)
+                 memory_cell=memory.cell, memory_retrieval=retrieval)
     return mmap

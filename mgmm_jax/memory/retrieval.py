@@ -1,31 +1,52 @@
 """A trained memory and its retrieval: every pair of a scene in one call.
 
-`Memory.predict(scene, k)` rasterizes the scene once, encodes the image for all K pairs
-(one jitted call), and takes, per pair, the k nearest cluster centroids in that pair's
-latent space (`lax.top_k` over all pairs at once). The predicted a -> b distance comes from
-the retrieved clusters (`Memory.combine`):
+`Memory.predict(scene, k, retrieval=...)` returns, per ordered pair, the k best of the
+memory's stored paths (clusters) and a predicted a -> b distance. How the paths are found
+(`RETRIEVALS`):
 
-* "top1" or "mean<n>": the length of the nearest cluster, or the mean of the n nearest
-  (the seed's published C++ averages the top 5);
-* "verified" (the default of new bundles): every cluster of the pair and the straight segment
-  are checked against the scene's own occupancy grid (the image the encoder saw, at its
-  fine resolution); each costs its length plus 2 m per metre that runs through an obstacle,
-  the cheapest is the distance, and the returned paths are ordered by that cost. The
-  planned lengths are what the memory knows; the check keeps a path that the new layout
-  blocks from standing for the pair. On held-out published instances it ranks pairs better
-  than the retrieved lengths alone and than the straight line (docs/benchmarks.md, "Motion memory");
-* "geodesic": the paths as "verified" ranks them, the distances from the scene's grid
-  geodesic (`planning.geodesic`, no learning; "verified"'s distance where the geodesic's
-  graph does not connect a pair). It costs P - 1 Dijkstra searches on the scene's SDF
-  (~30 ms for 4 points, ~40 for 9, ~70 for 16 on one core, the SDF's build not counted) and
-  ranks pairs better than "verified" in the 4- and 9-point cells; `train --combine auto`
-  picks it where it scores higher on the training environments, 16-point cells excepted
-  (`choose_distances`).
+* "paper" (the seed's CallMMemory): the scene is rasterized once and encoded for all K
+  pairs (one jitted call, `retrieve_kernel`); each pair's k nearest cluster centroids in
+  its latent space (`lax.top_k` over all pairs at once), ranked by latent distance.
+  Nothing is checked in the scene.
+* "check-all": no encoder. Every stored path of every pair and each pair's straight
+  segment are checked against the scene's own occupancy grid (the image the encoder would
+  see, at its fine resolution; `check_all_kernel`); each costs its length plus `detour`
+  (2 m by default) per metre that runs through an obstacle, and the paths are ranked by that
+  cost (ties: the lower cluster id). On held-out published instances this ranks pairs
+  better than the retrieved lengths alone and than the straight line (docs/benchmarks.md,
+  "Motion memory").
+* "learned": the encoder proposes each pair's `candidates` nearest clusters (8 by default)
+  and only those are checked and ranked as "check-all" ranks them (`ranked_kernel`; ties by
+  latent distance).
+
+The predicted distance comes from the ranked paths (`combine`, by default the memory's;
+"mean5" in "paper"):
+
+* "top1" or "mean<n>": the length of the best path, or the mean of the n best (the seed's
+  published C++ averages the top 5);
+* "verified" (the default of new bundles; "check-all" and "learned" only): the cheapest
+  check cost of a -> b's and b -> a's paths and of the straight segment. The planned
+  lengths are what the memory knows; the check keeps a path that the new layout blocks
+  from standing for the pair;
+* "geodesic" ("check-all" and "learned" only): the scene's grid geodesic (`planning.geodesic`,
+  no learning; "verified"'s distance where the geodesic's graph does not connect a pair).
+  It costs P - 1 Dijkstra searches on the scene's SDF (~30 ms for 4 points, ~40 for 9, ~70
+  for 16 on one core, the SDF's build not counted) and ranks pairs better than "verified"
+  in the 4- and 9-point cells; `train --combine auto` picks it where it scores higher on
+  the training environments, 16-point cells excepted (`choose_distances`).
+
+Without `retrieval`, `predict` keeps its older reading of `combine`: "verified" and
+"geodesic" are "check-all" ("learned" when `candidates` is given), "top1" and "mean<n>"
+are "paper" ("learned" ordered by clear share with `rerank`).
+
+Only the encoder's forward pass imports Flax (`encoder.encode`, on the first "paper" or
+"learned" call): a plan with "check-all" never imports it.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import numbers
 import time
 
 import jax
@@ -34,8 +55,8 @@ import numpy as np
 
 from mgmm_jax import aot
 from mgmm_jax.errors import MgmmError
-from mgmm_jax.memory.dataset import POINT_TOL, cell_pairs
-from mgmm_jax.memory.encoder import EncoderConfig, encode
+from mgmm_jax.memory.dataset import POINT_TOL, cell_pairs, resample
+from mgmm_jax.memory.encoder_config import EncoderConfig
 from mgmm_jax.memory.raster import RasterConfig, rasterize, scene_geometry
 from mgmm_jax.planning.geodesic import GeodesicConfig, geodesic_distances
 from mgmm_jax.world.scene import Scene
@@ -50,6 +71,8 @@ def pair_index(a: int, b: int, n_points: int) -> int:
 
 def _latent_distances(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: RasterConfig):
     """(f32[K,C] latent distance of the scene to every cluster (inf: padding), f32[K,D])."""
+    from mgmm_jax.memory.encoder import encode  # Flax: only where the encoder runs
+
     img = rasterize(geom, rcfg)
     lat = encode(params, img[None], enc)[:, 0]
     d = jnp.sqrt(jnp.sum((centroids - lat[:, None, :]) ** 2, axis=-1))
@@ -69,6 +92,10 @@ def retrieve_kernel(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: R
 
 
 COMBINES = ("verified", "geodesic", "top1")  # and "mean<n>"
+CHECKED = ("verified", "geodesic")  # the combinations that need the check costs
+RETRIEVALS = ("paper", "check-all", "learned")
+LEARNED_CANDIDATES = 8  # clusters per pair the encoder proposes in "learned"
+PAPER_COMBINE = "mean5"  # "paper"'s distances: the mean of the 5 nearest (the seed's C++)
 
 
 def _is_mean(combine: str) -> bool:
@@ -85,10 +112,25 @@ def check_combine(combine: str, where: str) -> str:
     return combine
 
 
+def _is_count(value, low: int) -> bool:
+    """Whether `value` is an integer (not a bool) >= low."""
+    return (isinstance(value, numbers.Integral) and not isinstance(value, bool)
+            and value >= low)
+
+
+def check_retrieval(retrieval, where: str) -> str:
+    """`retrieval` if it names a retrieval mode (`RETRIEVALS`), else MgmmError naming `where`."""
+    if not isinstance(retrieval, str) or retrieval not in RETRIEVALS:
+        raise MgmmError(f"{where}: unknown retrieval {retrieval!r} (one of "
+                        f"{', '.join(RETRIEVALS)})")
+    return retrieval
+
+
 CHECK_SPACING = 0.5  # m between the check points of a retrieved path
-# Clusters per pair that "verified" checks in the scene; None: all of them. On held-out
-# random-4 (100 clusters per pair) the encoder's nearest 16 / 32 ranked pairs at Spearman
-# 0.820 / 0.827, all of them at 0.862 (experiments/memory_quality.py, docs/benchmarks.md).
+# Clusters per pair that "verified" checks in the scene without `retrieval`; None: all of
+# them ("check-all"). On held-out random-4 (100 clusters per pair) the encoder's nearest
+# 16 / 32 ranked pairs at Spearman 0.820 / 0.827, all of them at 0.862
+# (experiments/memory_quality.py, docs/benchmarks.md).
 VERIFY_CANDIDATES = None
 DETOUR = 2.0  # m of predicted detour per metre of a path that runs through an obstacle
 CHECK_WINDOW = 1  # fine pixels around a check point that must hold no obstacle sample
@@ -177,17 +219,53 @@ def ranked_kernel(params, geom, centroids, cvalid, lengths, pts, owner, counts, 
     return idx, take(d_cand), take(clear), take(cost), _blocked(win, geom, line, lmask, rcfg)
 
 
+@aot.jit(static_argnames=("rcfg", "out", "window"))
+def check_all_kernel(geom, cvalid, lengths, pts, owner, counts, line, lmask, detour,
+                     rcfg: RasterConfig, out: int, window: int = 1):
+    """"check-all": every cluster of every pair checked in the scene, no encoder.
+
+    The check of `ranked_kernel` (the same check points, window and cost: length + detour x
+    blocked length) over all clusters; the `out` cheapest of each pair are returned (ties:
+    the lower cluster id).
+
+    Args:
+        cvalid: bool[K,C] real clusters; lengths: f32[K,C] (0 for padding); detour: f32[].
+        pts, owner, counts, line, lmask: as `ranked_kernel` takes them.
+
+    Returns:
+        (idx i32[K,out], clear share f32[K,out] (-1: padding), cost f32[K,out] (inf:
+        padding), i32[K] blocked check points of the straight segments).
+    """
+    n_pairs, n_c = counts.shape
+    hits, win = _cluster_hits(geom, pts, owner, n_pairs, n_c, rcfg, window)
+    clear = jnp.where(cvalid, 1.0 - hits / jnp.maximum(counts, 1.0), -1.0)
+    cost = jnp.where(cvalid, lengths + detour * CHECK_SPACING * hits, jnp.inf)
+    neg, idx = jax.lax.top_k(-cost, out)
+    return (idx, jnp.take_along_axis(clear, idx, axis=1), -neg,
+            _blocked(win, geom, line, lmask, rcfg))
+
+
 @dataclasses.dataclass(frozen=True)
 class Prediction:
     """Every pair's retrieval for one scene.
 
     Attributes:
         distances: f64[P,P] predicted a -> b distance (memory point order), 0 on the diagonal.
-        top: i64[K,k] retrieved clusters per pair, best first (-1: fewer than k clusters).
-        latent_distance: f64[K,k] their distance in the pair's latent space.
+        top: i64[K,k] retrieved clusters per pair (pair order of `cell_pairs`), best first
+            (-1: fewer than k clusters).
+        latent_distance: f64[K,k] their distance in the pair's latent space (inf: padding;
+            NaN everywhere in "check-all", which runs no encoder).
         clear: f64[K,k] share of each returned path that is clear in the scene (NaN where
-            the prediction did not check it: "top1"/"mean<n>" without rerank).
-        seconds: wall time of the prediction (raster + encode + retrieve).
+            the prediction did not check it: "paper", and padding).
+        seconds: wall time of the prediction (raster, encoder and/or check, ranking).
+        ids: i64[P,P,k] the same clusters by point pair (memory point order): ids[a, b] are
+            the memory's path ids behind `paths(a, b)`, best first, -1 where fewer (and on
+            the diagonal).
+        scores: f64[P,P,k] the score each was ranked by, lower first: the check cost (m)
+            where the paths were checked ("check-all", "learned"), the latent distance in
+            "paper", 1 - the clear share with `rerank`; inf where ids is -1.
+        retrieval: the mode that ranked them (`RETRIEVALS`); combine: the distances'
+            combination.
     """
 
     memory: Memory
@@ -196,6 +274,10 @@ class Prediction:
     latent_distance: np.ndarray
     clear: np.ndarray
     seconds: float
+    ids: np.ndarray
+    scores: np.ndarray
+    retrieval: str
+    combine: str
 
     def paths(self, a: int, b: int) -> list[np.ndarray]:
         """Up to k xy polylines f64[n,2] from point a to point b, best first."""
@@ -336,11 +418,9 @@ class Memory:
     def _checks(self):
         """The check points, every `CHECK_SPACING` m, of every cluster path (flat: f32[N,2],
         their cluster i32[N], sorted, K * C for padding; counts f32[K,C]) and of every pair's
-        straight segment (f32[K,M,2], bool[K,M]), and the cluster lengths f32[K,C] (0 for
-        padding), on the device."""
+        straight segment (f32[K,M,2], bool[K,M]), the cluster lengths f32[K,C] (0 for
+        padding) and bool[K,C] real clusters, on the device."""
         if getattr(self, "_check", None) is None:
-            from mgmm_jax.memory.training import resample
-
             k, c = self.cvalid.shape
             res = [resample(self.path(i, j), CHECK_SPACING) if self.cvalid[i, j]
                    else np.zeros((0, 2)) for i in range(k) for j in range(c)]
@@ -359,69 +439,137 @@ class Memory:
             for i, r in enumerate(lines):
                 line[i, :len(r)], lm[i, :len(r)] = r, True
             lens = np.nan_to_num(np.asarray(self.lengths, np.float32), nan=0.0)
-            self._check = jax.device_put((pts, owner, counts, line, lm, lens))
+            self._check = jax.device_put((pts, owner, counts, line, lm, lens,
+                                          np.asarray(self.cvalid, bool)))
         return self._check
 
-    def predict(self, scene: Scene, k: int = 5, combine: str | None = None,
-                rerank: int = 0, candidates: int | None = VERIFY_CANDIDATES,
-                detour: float | None = None, window: int = CHECK_WINDOW) -> Prediction:
-        """Retrieve every pair's k best experiences for a scene (see the module doc).
+    def _mode(self, retrieval, combine, candidates, rerank) -> tuple[str, str, bool]:
+        """(retrieval mode, distance combination, ordered by clear share) of a `predict`
+        call; MgmmError for a combination the mode cannot make."""
+        where = f"memory {self.cell}"
+        if retrieval is None:  # the older reading of `combine` alone
+            how = check_combine(combine or self.combine, where)
+            if how in CHECKED:
+                return ("check-all" if candidates is None else "learned"), how, False
+            return ("learned", how, True) if rerank else ("paper", how, False)
+        mode = check_retrieval(retrieval, where)
+        how = check_combine(combine or (PAPER_COMBINE if mode == "paper" else self.combine),
+                            where)
+        if rerank:
+            raise MgmmError(f"{where}: rerank orders the encoder's nearest clusters by their "
+                            f"clear share, without retrieval=; with retrieval={mode!r} give "
+                            "rerank=0 (retrieval='learned' checks the encoder's candidates)")
+        if mode == "paper" and how in CHECKED:
+            raise MgmmError(f"{where}: retrieval 'paper' checks nothing in the scene, so its "
+                            f"distances are top1 or mean<n>, not {how!r} (use 'check-all' "
+                            "or 'learned')")
+        if mode == "check-all" and candidates is not None:
+            raise MgmmError(f"{where}: candidates={candidates!r} is the encoder's proposals "
+                            "of retrieval 'learned'; 'check-all' checks every stored path")
+        return mode, how, False
 
-        combine: "top1", "mean<n>" (the seed's: lengths of the nearest clusters), or
-            "verified": the `candidates` nearest clusters (None: all) of each pair and its straight
-            segment are checked in the scene's own occupancy grid; each costs its length
-            plus `detour` (default: the memory's) times the length of it that runs through
-            obstacles; the
-            predicted distance is the cheapest of a -> b's and b -> a's candidates (a
-            reversed path is the same geometry), and the paths are ordered by that cost;
-            "geodesic": the paths of "verified", the distances of the scene's grid geodesic
-            (the memory's `geodesic` settings; the scene's SDF grid is built once per scene
-            and cached), "verified"'s where the geodesic does not connect a pair.
-        rerank: with "top1"/"mean<n>", if > k, take that many nearest clusters and order
-            them by how clear their path is in the scene (then by latent distance).
+    def predict(self, scene: Scene, k: int | None = 5, combine: str | None = None,
+                rerank: int = 0, candidates: int | None = VERIFY_CANDIDATES,
+                detour: float | None = None, window: int = CHECK_WINDOW,
+                retrieval: str | None = None) -> Prediction:
+        """Retrieve every pair's k best stored paths for a scene (see the module doc).
+
+        Args:
+            k: paths returned per pair (None: every stored path of each pair).
+            retrieval: "paper" (the encoder's nearest, nothing checked), "check-all" (every
+                stored path checked in the scene, no encoder) or "learned" (the encoder's
+                `candidates` nearest checked); None: from `combine`, as the module doc says.
+            combine: the distances (None: the memory's; "mean5" in "paper"): "top1",
+                "mean<n>" (the lengths of the best paths), "verified" (the cheapest check
+                cost of a -> b's and b -> a's paths and the straight segment, a reversed
+                path being the same geometry) or "geodesic" (the scene's grid geodesic, the
+                memory's `geodesic` settings, the scene's SDF grid built once per scene and
+                cached; "verified"'s where the geodesic does not connect a pair).
+            candidates: the clusters per pair the encoder proposes in "learned" (None: 8,
+                `LEARNED_CANDIDATES`; raised to k where k is larger; with k None all of them
+                are returned, -1 after); without `retrieval`, giving it with
+                "verified"/"geodesic" means "learned".
+            detour: m of predicted detour per metre of a checked path that runs through an
+                obstacle (None: the memory's).
+            rerank: without `retrieval`, with "top1"/"mean<n>": if > k, take that many
+                nearest clusters and order them by how clear their path is in the scene
+                (then by latent distance).
+
+        Raises:
+            MgmmError: a scene of another cell (`match`), k < 1, an unknown retrieval or
+                combination, a combination its mode cannot make ("paper" with "verified" or
+                "geodesic"), candidates with "check-all", rerank with a retrieval.
         """
         t0 = time.perf_counter()
         self.match(scene)
+        where = f"memory {self.cell}"
         detour = self.detour if detour is None else float(detour)
-        if k < 1:
-            raise MgmmError(f"memory {self.cell}: k must be >= 1, got {k}")
-        how = combine or self.combine
-        check_combine(how, f"memory {self.cell}")
-        checked = how in ("verified", "geodesic")
         n_c = self.centroids.shape[1]
-        kk = min(int(k), n_c)
-        if checked:
-            kq = n_c if candidates is None else min(max(kk, int(candidates)), n_c)
+        if k is not None and not _is_count(k, 1):
+            raise MgmmError(f"{where}: k must be an integer >= 1 or None (every stored "
+                            f"path), got {k!r}")
+        if candidates is not None and not _is_count(candidates, 1):
+            raise MgmmError(f"{where}: candidates must be an integer >= 1, got {candidates!r}")
+        if not _is_count(rerank, 0):
+            raise MgmmError(f"{where}: rerank must be an integer >= 0, got {rerank!r}")
+        mode, how, by_clear = self._mode(retrieval, combine, candidates, rerank)
+        width = n_c if k is None else int(k)  # the columns returned (-1 beyond n_c)
+        kk = min(width, n_c)
+        if _is_mean(how):
+            n_comb = int(how[4:] or kk)  # "mean": of the k returned
         else:
-            n_comb = int(how[4:] or kk) if _is_mean(how) else kk
-            kq = min(max(kk, n_comb, int(rerank)), n_c)
+            n_comb = 1 if how == "top1" else kk
+        need = min(max(kk, n_comb), n_c)  # the columns the distances read
+        if by_clear:
+            kq = out = min(max(kk, n_comb, int(rerank)), n_c)
+        elif mode == "learned":
+            cand = LEARNED_CANDIDATES if candidates is None else int(candidates)
+            # at least k candidates; with k None, the candidates are what is returned
+            kq, out = min(max(1 if k is None else kk, cand), n_c), need
+        else:
+            kq = out = need
         geom = scene_geometry(scene, self.raster)
-        params, cents, cvalid = self._dev()
-        clear = None
-        if checked or rerank:
-            pts, owner, counts, line, lmask, lens = self._checks()
-            out = ranked_kernel(params, geom, cents, cvalid, lens, pts, owner, counts, line,
-                                lmask, np.float32(detour), self.encoder, self.raster, kq,
-                                kk if checked else kq,  # mean<n> reads n columns
-                                checked, int(window))
-            idx, dist, clear, cost, line_hits = (np.asarray(x) for x in out)
-        else:
+        nan = np.full((self.n_pairs, out), np.nan)
+        if mode == "paper":
+            params, cents, cvalid = self._dev()
             idx, dist, _ = retrieve_kernel(params, geom, cents, cvalid, self.encoder,
                                            self.raster, kq)
-        idx, dist = np.asarray(idx).astype(np.int64), np.asarray(dist, np.float64)
-        idx = np.where(np.isfinite(dist), idx, -1)
-        if checked:
-            straight = (np.linalg.norm(self.points[self.pairs[:, 1]]
-                                       - self.points[self.pairs[:, 0]], axis=1)
-                        + detour * CHECK_SPACING * line_hits.astype(np.float64))
-            flat = np.minimum(cost[:, 0].astype(np.float64), straight)
+            dist = np.asarray(dist, np.float64)
+            score, clear, cost, line_hits = dist, nan, None, None
         else:
-            flat = self.combined(idx, combine)
+            pts, owner, counts, line, lmask, lens, valid = self._checks()
+            if mode == "check-all":
+                idx, clear, cost, line_hits = check_all_kernel(
+                    geom, valid, lens, pts, owner, counts, line, lmask, np.float32(detour),
+                    self.raster, out, int(window))
+                cost = np.asarray(cost, np.float64)
+                dist, score = nan, cost
+            else:
+                params, cents, cvalid = self._dev()
+                idx, dist, clear, cost, line_hits = ranked_kernel(
+                    params, geom, cents, cvalid, lens, pts, owner, counts, line, lmask,
+                    np.float32(detour), self.encoder, self.raster, kq, out, not by_clear,
+                    int(window))
+                dist, cost = np.asarray(dist, np.float64), np.asarray(cost, np.float64)
+                score = cost
+            clear = np.asarray(clear, np.float64)
+            if by_clear:
+                score = 1.0 - clear
+        real = np.isfinite(cost if mode == "check-all" else dist)
+        idx = np.where(real, np.asarray(idx).astype(np.int64), -1)
+        clear = np.where(real, clear, np.nan)
+        score = np.where(real, score, np.inf)
+        pr = self.pairs
+        if how in CHECKED:
+            straight = (np.linalg.norm(self.points[pr[:, 1]] - self.points[pr[:, 0]], axis=1)
+                        + detour * CHECK_SPACING * np.asarray(line_hits, np.float64))
+            flat = np.minimum(cost[:, 0], straight)
+        else:
+            flat = self.combined(idx, how)
         p = len(self.points)
         d = np.zeros((p, p))
-        pr = self.pairs
         d[pr[:, 0], pr[:, 1]] = flat
-        if checked:
+        if how in CHECKED:
             # A path reversed is the same geometry, so b -> a's candidates bound a -> b too;
             # our planned lengths differ by direction only through the planner's noise.
             d = np.minimum(d, d.T)
@@ -430,11 +578,19 @@ class Memory:
 
             g = geodesic_distances(scene_sdf(scene), self.points, self.geodesic)
             d = np.where(np.isfinite(g), g, d)
-        clear = (np.full(idx.shape, np.nan) if clear is None
-                 else np.where(idx >= 0, np.asarray(clear, np.float64), np.nan))
-        return Prediction(memory=self, distances=d, top=idx[:, :kk],
-                          latent_distance=dist[:, :kk], clear=clear[:, :kk],
-                          seconds=time.perf_counter() - t0)
+
+        def cols(a, fill):  # the first kk columns, padded to `width`
+            a = a[:, :kk]
+            return np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=fill)
+
+        top, score = cols(idx, -1), cols(score, np.inf)
+        ids = np.full((p, p, width), -1, np.int64)
+        scores = np.full((p, p, width), np.inf)
+        ids[pr[:, 0], pr[:, 1]], scores[pr[:, 0], pr[:, 1]] = top, score
+        return Prediction(memory=self, distances=d, top=top,
+                          latent_distance=cols(dist, np.inf), clear=cols(clear, np.nan),
+                          seconds=time.perf_counter() - t0, ids=ids, scores=scores,
+                          retrieval=mode, combine=how)
 
 
 # --------------------------------------------------------------------------- building
