@@ -12,7 +12,7 @@ from memory_fixture import small_memory
 
 import mgmm_jax as mg
 from mgmm_jax.errors import MgmmError
-from mgmm_jax.memory.bundle import load_memory, save_memory
+from mgmm_jax.memory.bundle import VERSION, load_memory, save_memory
 from mgmm_jax.memory.encoder import encode_pair, pair_params
 from mgmm_jax.memory.raster import raster_scene
 from mgmm_jax.memory.retrieval import pair_index
@@ -158,7 +158,9 @@ def test_refusals_name_the_file_and_reason(mem_and_file, tmp_path):
                                 lambda a: a.update(format=np.array("mgmm-experiences/1"))),
                        "format")
     cases["newer"] = (_rewrite(path, tmp_path / "new.npz",
-                               lambda a: a.update(version=np.array(2))), "newer")
+                               lambda a: a.update(version=np.array(VERSION + 1))), "newer")
+    cases["unknown"] = (_rewrite(path, tmp_path / "v0.npz",
+                                 lambda a: a.update(version=np.array(0))), "unknown")
 
     def tamper(a):
         a["lengths"] = a["lengths"] + 1.0
@@ -321,3 +323,16 @@ def test_shipped_bundles_hold_no_folder_of_the_machine_they_were_made_on():
             meta = json.loads(str(z["meta"]))
         bad = [s for s in _strings(meta) if home.search(s) or Path(s).is_absolute()]
         assert bad == [], f"{path.name}: {bad}"
+
+
+def test_a_version_1_bundle_still_loads(mem_and_file, tmp_path):
+    mem, _, path = mem_and_file
+    from mgmm_jax.memory.bundle import _digest
+
+    def to_v1(a):
+        a["version"] = np.array(1)
+        a["checksum"] = np.array(_digest(a))
+
+    old = load_memory(_rewrite(path, tmp_path / "v1.npz", to_v1))
+    assert old.keys is None
+    np.testing.assert_array_equal(old.centroids, load_memory(path).centroids)

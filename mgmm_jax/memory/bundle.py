@@ -2,7 +2,8 @@
 
 Contents: `format` ("mgmm-memory"), `version` (int), `meta` (JSON text: cell, robot, latent
 size, encoder and raster settings, package versions, training facts), `points` (the cell's
-fingerprint), the parameters as float16 arrays named `param/<path>`, centroids (float16),
+fingerprint), the parameters as float16 arrays named `param/<path>` (and, from version 2,
+the optional key tower's as `keyparam/<path>`, its settings in meta "keys"), centroids (float16),
 cluster validity, lengths, and the paths (xy quantized to uint16, with offsets), plus `checksum`: the
 sha256 of every other entry (name, dtype, shape, bytes, in name order). Loading refuses, with
 an MgmmError naming the file and the reason: a missing, empty, truncated or corrupted file
@@ -26,11 +27,11 @@ from mgmm_jax.errors import MgmmError
 from mgmm_jax.memory.dataset import parse_cell
 from mgmm_jax.memory.encoder_config import EncoderConfig
 from mgmm_jax.memory.raster import RasterConfig
-from mgmm_jax.memory.retrieval import DETOUR, Memory
+from mgmm_jax.memory.retrieval import DETOUR, KeyTower, Memory
 from mgmm_jax.planning.geodesic import GeodesicConfig
 
 FORMAT = "mgmm-memory"
-VERSION = 1
+VERSION = 2  # 2: the optional key tower (`keyparam/...`, meta "keys"); 1 still loads
 DATA_DIR = Path(__file__).resolve().parent.parent / "data" / "memory"
 _REQUIRED = ("format", "version", "meta", "points", "centroids", "cvalid", "lengths",
              "path_offsets", "path_xy", "checksum")
@@ -100,12 +101,15 @@ def memory_arrays(mem: Memory) -> dict:
     meta = {"cell": mem.cell, "robot": mem.robot, "latent": mem.latent,
             "encoder": {"kind": mem.encoder.kind, "latent": mem.encoder.latent,
                         "channels": list(mem.encoder.channels), "proj": mem.encoder.proj,
-                        "hidden": mem.encoder.hidden},
+                        "hidden": mem.encoder.hidden, "probes": mem.encoder.probes,
+                        "levels": list(mem.encoder.levels)},
             "raster": {"fine": mem.raster.fine, "image": mem.raster.image,
                        "spacing": mem.raster.spacing},
             "combine": mem.combine, "detour": mem.detour, "geodesic": mem.geodesic.as_dict(),
             "versions": _versions(),
             "info": mem.meta}
+    if mem.keys is not None:
+        meta["keys"] = mem.keys.as_dict()
     out = {"format": np.array(FORMAT), "version": np.array(VERSION, np.int64),
            "meta": np.array(json.dumps(meta, sort_keys=True)),
            "points": np.asarray(mem.points, np.float64),
@@ -116,6 +120,9 @@ def memory_arrays(mem: Memory) -> dict:
            "path_xy": _quantize(mem.path_xy)}
     for name, leaf in traverse_util.flatten_dict(mem.params, sep="/").items():
         out[f"param/{name}"] = np.asarray(leaf, np.float16)
+    if mem.keys is not None:
+        for name, leaf in traverse_util.flatten_dict(mem.keys.params, sep="/").items():
+            out[f"keyparam/{name}"] = np.asarray(leaf, np.float16)
     out["checksum"] = np.array(_digest(out))
     return out
 
@@ -166,7 +173,7 @@ def load_memory(source) -> Memory:
     if version > VERSION:
         raise MgmmError(f"memory bundle {path}: format version {version} is newer than this "
                         f"package reads ({VERSION}); update mgmm_jax")
-    if version != VERSION:
+    if version not in (1, VERSION):
         raise MgmmError(f"memory bundle {path}: format version {version} unknown "
                         f"(this package reads {VERSION})")
     missing = [n for n in _REQUIRED if n not in arrays]
@@ -179,11 +186,22 @@ def load_memory(source) -> Memory:
         e, r = meta["encoder"], meta["raster"]
         enc = EncoderConfig(kind=e["kind"], latent=int(e["latent"]),
                             channels=tuple(int(c) for c in e["channels"]), proj=int(e["proj"]),
-                            hidden=int(e["hidden"]))
+                            hidden=int(e["hidden"]), probes=int(e.get("probes", 128)),
+                            levels=tuple(int(v) for v in e.get("levels", (1, 3))))
         rcfg = RasterConfig(fine=int(r["fine"]), image=int(r["image"]),
                             spacing=float(r["spacing"]))
         params = _unflatten({n[len("param/"):]: arrays[n].astype(np.float32)
                              for n in arrays if n.startswith("param/")})
+        keys = None
+        if "keys" in meta:
+            kd = meta["keys"]
+            kp = _unflatten({n[len("keyparam/"):]: arrays[n].astype(np.float32)
+                             for n in arrays if n.startswith("keyparam/")})
+            if not kp:
+                raise KeyError("keyparam/ (meta names a key tower, the file has none)")
+            keys = KeyTower(params=kp, grid=int(kd["grid"]), width=int(kd["width"]),
+                            origin=tuple(float(v) for v in kd["origin"]),
+                            size=float(kd["size"]), spacing=float(kd["spacing"]))
         mem = Memory(cell=str(meta["cell"]), points=arrays["points"].astype(np.float64),
                      robot=str(meta["robot"]), encoder=enc, raster=rcfg, params=params,
                      centroids=arrays["centroids"].astype(np.float32),
@@ -194,7 +212,8 @@ def load_memory(source) -> Memory:
                      combine=str(meta.get("combine", "mean5")),
                      detour=float(meta.get("detour", DETOUR)),
                      geodesic=GeodesicConfig(**meta.get("geodesic", {})),
-                     meta=dict(meta.get("info", {}), versions=meta.get("versions", {})))
+                     meta=dict(meta.get("info", {}), versions=meta.get("versions", {})),
+                     keys=keys)
     except (KeyError, ValueError, TypeError) as exc:
         raise MgmmError(f"memory bundle {path}: bad metadata ({type(exc).__name__}: {exc})") \
             from None

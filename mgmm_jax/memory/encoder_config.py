@@ -6,18 +6,21 @@ from __future__ import annotations
 
 import dataclasses
 
-KINDS = ("shared", "stacked")
+KINDS = ("shared", "stacked", "probes")
 
 
 @dataclasses.dataclass(frozen=True)
 class EncoderConfig:
     """Attributes:
-        kind: "shared" or "stacked".
+        kind: "shared" or "stacked" (image encoders, `encoder.py`), or "probes" (each pair's
+            MLP of the occupancy at its probe points, `probes.py`: no image, no Flax).
         latent: D, size of each pair's latent space.
         channels: conv channels of the trunk.
         proj: width of the shared projection (shared kind).
-        hidden: width of each pair's head (shared kind; 16 keeps a 240-pair bundle under
-            5 MB: 0.62 M head parameters in float16).
+        hidden: width of each pair's head (shared and probes kinds; 16 keeps a 240-pair
+            bundle under 5 MB: 0.62 M head parameters in float16 for shared).
+        probes: probe points per pair (probes kind).
+        levels: the window radii, in fine pixels, read at each probe (probes kind).
     """
 
     kind: str = "shared"
@@ -25,6 +28,8 @@ class EncoderConfig:
     channels: tuple = (8, 16, 32)
     proj: int = 128
     hidden: int = 16
+    probes: int = 128
+    levels: tuple = (1, 3)
 
     def __post_init__(self):
         if self.kind not in KINDS:

@@ -4,10 +4,12 @@
 memory's stored paths (clusters) and a predicted a -> b distance. How the paths are found
 (`RETRIEVALS`):
 
-* "paper" (the seed's CallMMemory): the scene is rasterized once and encoded for all K
-  pairs (one jitted call, `retrieve_kernel`); each pair's k nearest cluster centroids in
-  its latent space (`lax.top_k` over all pairs at once), ranked by latent distance.
-  Nothing is checked in the scene.
+* "paper" (the seed's CallMMemory): the scene is encoded once for all K pairs (one jitted
+  call, `retrieve_kernel`); each pair's k nearest cluster centroids in its latent space
+  (`lax.top_k` over all pairs at once), ranked by latent distance. Nothing is checked in
+  the scene. The encoder is the memory's: the seed's image encoder, or (memories trained
+  for retrieval, `memory.ranking`) the probe encoder, whose centroids are the keys of the
+  stored paths.
 * "check-all": no encoder. Every stored path of every pair and each pair's straight
   segment are checked against the scene's own occupancy grid (the image the encoder would
   see, at its fine resolution; `check_all_kernel`); each costs its length plus `detour`
@@ -16,8 +18,9 @@ memory's stored paths (clusters) and a predicted a -> b distance. How the paths 
   better than the retrieved lengths alone and than the straight line (docs/benchmarks.md,
   "Motion memory").
 * "learned": the encoder proposes each pair's `candidates` nearest clusters (8 by default)
-  and only those are checked and ranked as "check-all" ranks them (`ranked_kernel`; ties by
-  latent distance).
+  and only those are checked and ranked as "check-all" ranks them (`learned_kernel`: only
+  the candidates' check points are gathered, so the check does not grow with the library;
+  ties by latent distance).
 
 The predicted distance comes from the ranked paths (`combine`, by default the memory's;
 "mean5" in "paper"):
@@ -39,8 +42,9 @@ Without `retrieval`, `predict` keeps its older reading of `combine`: "verified" 
 "geodesic" are "check-all" ("learned" when `candidates` is given), "top1" and "mean<n>"
 are "paper" ("learned" ordered by clear share with `rerank`).
 
-Only the encoder's forward pass imports Flax (`encoder.encode`, on the first "paper" or
-"learned" call): a plan with "check-all" never imports it.
+Only the image encoder's forward pass imports Flax (`encoder.encode`, on the first "paper"
+or "learned" call of such a memory): a plan with "check-all", or with a probe-encoder
+memory in any mode, never imports it.
 """
 
 from __future__ import annotations
@@ -70,14 +74,50 @@ def pair_index(a: int, b: int, n_points: int) -> int:
     return a * (n_points - 1) + (b if b < a else b - 1)
 
 
+def _query(params, geom, enc: EncoderConfig, rcfg: RasterConfig):
+    """f32[K,D] every pair's latent of the scene."""
+    if enc.kind == "probes":  # each pair reads the occupancy at its probes (`probes.py`)
+        from mgmm_jax.memory.augment import windows
+        from mgmm_jax.memory.probes import probe_query
+        from mgmm_jax.memory.raster import fine_occupancy, identity_moves
+
+        rot, shift = identity_moves(geom)
+        win = windows(fine_occupancy(geom, rot, shift, rcfg.fine)[None], max(enc.levels))
+        return probe_query(params, win, geom.origin, geom.size, enc.levels)[:, 0]
+    from mgmm_jax.memory.encoder import encode  # Flax: only where the image encoder runs
+
+    return encode(params, rasterize(geom, rcfg)[None], enc)[:, 0]
+
+
+def _distances(lat, centroids):
+    """f32[K,...] latent distance of lat f32[K,D] to centroids f32[K,...,D] (no [K,C,D]
+    temporary: one pass over the centroids)."""
+    c2 = jnp.sum(centroids * centroids, axis=-1)
+    dot = jnp.einsum("k...d,kd->k...", centroids, lat)
+    return jnp.sqrt(jnp.maximum(c2 - 2.0 * dot + jnp.sum(lat * lat, -1).reshape(
+        (-1,) + (1,) * (c2.ndim - 1)), 0.0))
+
+
 def _latent_distances(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: RasterConfig):
     """(f32[K,C] latent distance of the scene to every cluster (inf: padding), f32[K,D])."""
-    from mgmm_jax.memory.encoder import encode  # Flax: only where the encoder runs
+    lat = _query(params, geom, enc, rcfg)
+    return jnp.where(cvalid, _distances(lat, centroids), jnp.inf), lat
 
-    img = rasterize(geom, rcfg)
-    lat = encode(params, img[None], enc)[:, 0]
-    d = jnp.sqrt(jnp.sum((centroids - lat[:, None, :]) ** 2, axis=-1))
-    return jnp.where(cvalid, d, jnp.inf), lat
+
+def _indexed_nearest(params, geom, centroids, cvalid, index, enc, rcfg, cand: int,
+                     nprobe: int):
+    """(i32[K,cand] clusters, f32[K,cand] latent distances (inf: none)) from the `nprobe`
+    lists of `index` (`KeyIndex`) nearest to each pair's latent, exact within them."""
+    lat = _query(params, geom, enc, rcfg)
+    _, lists = jax.lax.top_k(-_distances(lat, index.coarse), nprobe)  # K,np
+    ids = jnp.take_along_axis(index.members, lists[..., None], axis=1).reshape(
+        lists.shape[0], -1)  # K,np*M (-1: padding)
+    safe = jnp.maximum(ids, 0)
+    keys = jnp.take_along_axis(centroids, safe[..., None], axis=1)  # K,np*M,D
+    ok = (ids >= 0) & jnp.take_along_axis(cvalid, safe, axis=1)
+    d = jnp.where(ok, _distances(lat, keys), jnp.inf)
+    neg, j = jax.lax.top_k(-d, cand)
+    return jnp.take_along_axis(safe, j, axis=1), -neg
 
 
 @aot.jit(static_argnames=("enc", "rcfg", "k"))
@@ -246,6 +286,49 @@ def check_all_kernel(geom, cvalid, lengths, pts, owner, counts, line, lmask, det
             _blocked(win, geom, line, lmask, rcfg))
 
 
+@aot.jit(static_argnames=("enc", "rcfg", "cand", "out", "lmax", "window", "nprobe"))
+def learned_kernel(params, geom, centroids, cvalid, lengths, pts, starts, counts, line, lmask,
+                   detour, enc: EncoderConfig, rcfg: RasterConfig, cand: int, out: int,
+                   lmax: int, window: int = 1, index=None, nprobe: int = 0):
+    """"learned": the encoder's `cand` nearest clusters of each pair, and only those checked.
+
+    The candidates' check points are gathered from the flat array (cluster k * C + c's run
+    from starts[k, c], counts[k, c] of them, at most `lmax`), so the work grows with K x
+    cand, not with the library: a pair may store any number of paths. Costs and the check
+    are `ranked_kernel`'s; the `out` (<= cand) cheapest are returned, ties by latent
+    distance. With `index` (a `KeyIndex`), the candidates are the nearest within its
+    `nprobe` lists nearest to the pair's latent (approximate), not over every cluster.
+
+    Returns:
+        (idx i32[K,out], latent distance f32[K,out] (inf: padding), clear share f32[K,out],
+        cost f32[K,out], i32[K] blocked check points of the straight segments).
+    """
+    if index is None:
+        d, _ = _latent_distances(params, geom, centroids, cvalid, enc, rcfg)
+        neg, idx = jax.lax.top_k(-d, cand)
+        dc = -neg
+    else:
+        idx, dc = _indexed_nearest(params, geom, centroids, cvalid, index, enc, rcfg, cand,
+                                   nprobe)
+
+    def take(a, i=idx):
+        return jnp.take_along_axis(a, i, axis=1)
+
+    n = take(counts)
+    j = jnp.arange(lmax)
+    mask = j < n[..., None]
+    p = pts[jnp.where(mask, take(starts)[..., None] + j, 0)]  # K,cand,L,2
+    win = _scene_window(geom, rcfg, window)
+    hits = _blocked(win, geom, p, mask, rcfg)
+    real = jnp.isfinite(dc)
+    clear = jnp.where(real, 1.0 - hits / jnp.maximum(n, 1.0), -1.0)
+    cost = jnp.where(real, take(lengths) + detour * CHECK_SPACING * hits, jnp.inf)
+    # Latent distances are O(1); 1e-4 of one only breaks ties of equal cost.
+    _, o = jax.lax.top_k(-(cost + 1e-4 * jnp.where(real, dc, 0.0)), out)
+    return (take(idx, o), take(dc, o), take(clear, o), take(cost, o),
+            _blocked(win, geom, line, lmask, rcfg))
+
+
 @dataclasses.dataclass(frozen=True)
 class Prediction:
     """Every pair's retrieval for one scene.
@@ -286,6 +369,30 @@ class Prediction:
         return [self.memory.path(k, int(c)) for c in self.top[k] if c >= 0]
 
 
+@dataclasses.dataclass(frozen=True)
+class KeyTower:
+    """How a memory makes the latent key of a path (`memory.ranking`): an MLP (hidden
+    `width`) of the path's footprint (metres of it in each of `grid` x `grid` squares over
+    the square of side `size` m from `origin`, from check points every `spacing` m) and its
+    length / size. The stored paths' keys are the memory's centroids.
+
+    Attributes:
+        params: the MLP's parameter pytree (float32, Flax's Dense layout).
+    """
+
+    params: dict
+    grid: int
+    width: int
+    origin: tuple
+    size: float
+    spacing: float
+
+    def as_dict(self) -> dict:
+        """The settings (everything but the parameters), JSON-ready."""
+        return {"grid": self.grid, "width": self.width, "origin": list(self.origin),
+                "size": self.size, "spacing": self.spacing}
+
+
 @dataclasses.dataclass
 class Memory:
     """A cell's trained motion memory.
@@ -306,6 +413,11 @@ class Memory:
         detour: "verified"'s m of detour per blocked m (chosen on training environments,
             `choose_detour`).
         geodesic: the settings of "geodesic"'s grid geodesic.
+        keys: the key tower that made the centroids from the paths (`memory.ranking`;
+            None: the centroids are the seed's mean latents of each path's environments).
+        index: an approximate index of the centroids that "learned" searches instead of
+            all of them (`memory.index.KeyIndex`, for large libraries; not stored in
+            bundles).
         meta: free information (training settings, versions, timings).
     """
 
@@ -324,10 +436,14 @@ class Memory:
     detour: float = DETOUR
     geodesic: GeodesicConfig = dataclasses.field(default_factory=GeodesicConfig)
     meta: dict = dataclasses.field(default_factory=dict)
+    keys: KeyTower | None = None
+    index: object = None
 
     def __post_init__(self):
         self._device = None
         self._check = None
+        self._start = None
+        self._index = None
 
     def __repr__(self) -> str:
         """One short line (the arrays and parameters are left out), e.g. "Memory(cell='maze-9',
@@ -469,6 +585,16 @@ class Memory:
                             "of retrieval 'learned'; 'check-all' checks every stored path")
         return mode, how, False
 
+    def _starts(self):
+        """(i32[K,C] where each cluster's check points start in `_checks`' flat array, on
+        the device; the most check points of any cluster, rounded up to 64)."""
+        if getattr(self, "_start", None) is None:
+            counts = np.asarray(self._checks()[2]).astype(np.int64)
+            starts = (np.cumsum(counts.reshape(-1)) - counts.reshape(-1)).reshape(counts.shape)
+            lmax = max(64, -(-int(counts.max(initial=1)) // 64) * 64)
+            self._start = (jax.device_put(starts.astype(np.int32)), lmax)
+        return self._start
+
     def predict(self, scene: Scene, k: int | None = 5, combine: str | None = None,
                 rerank: int = 0, candidates: int | None = VERIFY_CANDIDATES,
                 detour: float | None = None, window: int = CHECK_WINDOW,
@@ -545,13 +671,29 @@ class Memory:
                     self.raster, out, int(window))
                 cost = np.asarray(cost, np.float64)
                 dist, score = nan, cost
-            else:
+            elif by_clear:
                 params, cents, cvalid = self._dev()
                 idx, dist, clear, cost, line_hits = ranked_kernel(
                     params, geom, cents, cvalid, lens, pts, owner, counts, line, lmask,
-                    np.float32(detour), self.encoder, self.raster, kq, out, not by_clear,
+                    np.float32(detour), self.encoder, self.raster, kq, out, False,
                     int(window))
                 dist, cost = np.asarray(dist, np.float64), np.asarray(cost, np.float64)
+                score = cost
+            else:
+                params, cents, cvalid = self._dev()
+                starts, lmax = self._starts()
+                if self.index is not None and self._index is None:
+                    self._index = jax.device_put(self.index)
+                got = learned_kernel(params, geom, cents, cvalid, lens, pts, starts, counts,
+                                     line, lmask, np.float32(detour), self.encoder,
+                                     self.raster, kq, min(out, kq), lmax, int(window),
+                                     self._index,
+                                     0 if self.index is None else self.index.nprobe)
+                pad = out - min(out, kq)  # k None: the candidates, then -1
+                idx, dist, clear, cost = (np.pad(np.asarray(a, np.float64), ((0, 0), (0, pad)),
+                                                 constant_values=v)
+                                          for a, v in zip(got[:4], (0, np.inf, -1.0, np.inf)))
+                line_hits = got[4]
                 score = cost
             clear = np.asarray(clear, np.float64)
             if by_clear:
