@@ -113,3 +113,24 @@ def test_noise_in_place_of_the_weights_falls_to_random():
     learned, noised = recall(mem), recall(noise)
     assert learned >= 0.85 > random + 0.1
     assert noised < random + 0.15
+
+
+def test_the_key_index_searching_every_list_is_exact():
+    from memory_fixture import small_memory
+
+    from mgmm_jax.memory.index import build_index
+    from mgmm_jax.memory.ranking import retrain_memory
+
+    mem, exps, _, _ = small_memory()
+    new, _ = retrain_memory(mem, [x.scene for x in exps], steps=2, log=lambda *_: None)
+    lists = int(new.cvalid.sum(1).min())
+    full = dataclasses.replace(new, index=build_index(new.centroids, new.cvalid, lists, lists))
+    for x in exps[:2]:
+        a = new.predict(x.scene, k=3, retrieval="learned", candidates=3)
+        b = full.predict(x.scene, k=3, retrieval="learned", candidates=3)
+        np.testing.assert_array_equal(a.ids, b.ids)
+        np.testing.assert_allclose(a.distances, b.distances)
+    with pytest.raises(MgmmError, match="nprobe"):
+        build_index(new.centroids, new.cvalid, 2, 3)
+    with pytest.raises(MgmmError, match="fewer than"):
+        build_index(new.centroids, new.cvalid, lists + 1, 1)
