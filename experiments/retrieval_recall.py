@@ -3,6 +3,11 @@
     python experiments/retrieval_recall.py --out runs/recall [--cells random-4,storage-4] \
         [--train 0-99] [--eval 100-199] [--steps 1500] [--root ../shared/data/paper-instances]
     python experiments/retrieval_recall.py --table runs/recall
+    python experiments/retrieval_recall.py --out runs/recall --rescore --before DIR
+
+The bundles retrained are the shipped ones, or those in --before (DIR/<cell>.npz: the seed's
+encoders, e.g. `git show 9050cff:mgmm_jax/data/memory/<cell>.npz`, once the retrained ones
+ship). --rescore evaluates the bundles in --out again without training.
 
 For each cell, the shipped memory's library (its stored paths, made on published instances
 0-99) is kept, and its encoder and centroids are trained again for retrieval on the --train
@@ -18,8 +23,8 @@ a ranking hold a path within tol of it. Rankings:
 
 * learned: the retrained memory's latent distances (`retrieval="paper"`, k=None);
 * shipped: the shipped memory's own encoder and centroids (the seed's training);
-* noise: the retrained memory with every encoder parameter replaced by Gaussian noise of
-  that parameter's own mean and standard deviation (the keys kept);
+* noise: the retrained memory with every encoder weight replaced by Gaussian noise of that
+  weight array's own mean and standard deviation (the keys and probe positions kept);
 * random: k random stored paths; shortest: the k shortest (both see no environment).
 
 Each cell writes `<out>/<cell>.json` (figures, settings, seconds) and the retrained bundle
@@ -54,16 +59,21 @@ def pair_table(mem, pred) -> np.ndarray:
 
 
 def noisy(mem, seed: int = 0):
-    """`mem` with every encoder parameter replaced by noise of its own mean and scale."""
+    """`mem` with every encoder weight replaced by noise of its own mean and scale (the
+    probe encoder's probe positions, which are where the paths go, kept)."""
     import dataclasses
 
     import jax
 
     rng = np.random.default_rng(seed)
-    params = jax.tree_util.tree_map(
-        lambda x: (np.mean(x) + np.std(x) * rng.standard_normal(x.shape)).astype(np.float32),
-        mem.params)
-    return dataclasses.replace(mem, params=params)
+
+    def noise(path, x):
+        if any(getattr(p, "key", None) == "probe_xy" for p in path):
+            return x
+        return (np.mean(x) + np.std(x) * rng.standard_normal(x.shape)).astype(np.float32)
+
+    return dataclasses.replace(mem, params=jax.tree_util.tree_map_with_path(noise,
+                                                                           mem.params))
 
 
 def rank_config(args, n_pairs: int):
@@ -81,45 +91,79 @@ def rank_config(args, n_pairs: int):
     return dataclasses.replace(cfg, encoder=enc, width=args.width or cfg.width)
 
 
-def run_cell(cell: str, args, log) -> dict:
-    from mgmm_jax.memory.bundle import load_memory, save_memory
-    from mgmm_jax.memory.dataset import parse_cell
-    from mgmm_jax.memory.ranking import recall_at, retrain_memory
-    from mgmm_jax.world.published import load_published_instance
+def evaluate(mem, before, evals, seed: int = 0) -> dict:
+    """{"recall": {ranking: {"k@tol": share}}, "within": ...} of the retrained `mem` and its
+    baselines on the scenes `evals` (`before`: the memory it was retrained from)."""
+    from mgmm_jax.memory.ranking import recall_at
 
-    fam, grid = parse_cell(cell)
-    shipped = load_memory(cell)
-    load = lambda i: load_published_instance(args.root, fam, grid, i)
-    train = [load(i) for i in args.train]
-    evals = [load(i) for i in args.eval]
-    cfg = rank_config(args, shipped.n_pairs)
-    t0 = time.perf_counter()
-    mem, _ = retrain_memory(shipped, train, cfg, args.steps, seed=args.seed, log=log)
-    train_s = time.perf_counter() - t0
-    log(f"{cell}: trained in {train_s:.0f} s")
-    cost = np.stack([pair_table(shipped, shipped.predict(s, k=None, retrieval="check-all"))
+    cost = np.stack([pair_table(before, before.predict(s, k=None, retrieval="check-all"))
                      for s in evals])
-    rank = {"learned": mem, "shipped": shipped, "noise": noisy(mem, args.seed)}
+    rank = {"learned": mem, "shipped": before, "noise": noisy(mem, seed)}
     scores = {name: np.stack([pair_table(m, m.predict(s, k=None, retrieval="paper"))
                               for s in evals]) for name, m in rank.items()}
-    rng = np.random.default_rng(args.seed)
+    rng = np.random.default_rng(seed)
     scores["random"] = rng.random(cost.shape)
-    scores["shortest"] = np.broadcast_to(np.where(shipped.cvalid, shipped.lengths, np.inf),
+    scores["shortest"] = np.broadcast_to(np.where(before.cvalid, before.lengths, np.inf),
                                          cost.shape)
     recall = {name: {f"{k}@{tol:g}": recall_at(s, cost, k, tol) for k in KS for tol in TOLS}
               for name, s in scores.items()}
     best = cost.min(axis=-1, keepdims=True)
-    within = {f"{tol:g}": float(np.mean((cost <= best * (1 + tol)).sum(-1)))
-              for tol in TOLS}
+    return {"recall": recall,
+            "within": {f"{tol:g}": float(np.mean((cost <= best * (1 + tol)).sum(-1)))
+                       for tol in TOLS}}
+
+
+def _before(cell: str, args):
+    from mgmm_jax.memory.bundle import load_memory
+
+    return load_memory(Path(args.before) / f"{cell}.npz" if args.before else cell)
+
+
+def _scenes(cell: str, args, which):
+    from mgmm_jax.memory.dataset import parse_cell
+    from mgmm_jax.world.published import load_published_instance
+
+    fam, grid = parse_cell(cell)
+    return [load_published_instance(args.root, fam, grid, i) for i in which]
+
+
+def run_cell(cell: str, args, log) -> dict:
+    from mgmm_jax.memory.bundle import save_memory
+    from mgmm_jax.memory.ranking import retrain_memory
+
+    shipped = _before(cell, args)
+    cfg = rank_config(args, shipped.n_pairs)
+    t0 = time.perf_counter()
+    mem, _ = retrain_memory(shipped, _scenes(cell, args, args.train), cfg, args.steps,
+                            seed=args.seed, log=log)
+    train_s = time.perf_counter() - t0
+    log(f"{cell}: trained in {train_s:.0f} s")
     mem.meta["made_by"] = (f"experiments/retrieval_recall.py --train {args.train[0]}-"
                            f"{args.train[-1]} --steps {args.steps} (the library of the bundle "
                            f"before: {shipped.meta.get('made_by', '?')})")
     save_memory(mem, Path(args.out) / f"{cell}.npz")
-    return {"cell": cell, "recall": recall, "within": within,
+    return {"cell": cell, **evaluate(mem, shipped, _scenes(cell, args, args.eval), args.seed),
             "paths_per_pair": float(shipped.cvalid.sum(1).mean()),
             "train": f"{args.train[0]}-{args.train[-1]}",
             "eval": f"{args.eval[0]}-{args.eval[-1]}", "steps": args.steps,
             "train_seconds": round(train_s, 1), "config": repr(cfg)}
+
+
+def rescore(args) -> None:
+    """Evaluate the bundles already in --out again (no training), updating their JSON."""
+    from mgmm_jax.atomic import write_text_atomic
+    from mgmm_jax.memory.bundle import load_memory
+
+    for cell in args.cells.split(","):
+        dest = Path(args.out) / f"{cell}.json"
+        if not dest.is_file():
+            continue
+        r = json.loads(dest.read_text())
+        mem = load_memory(Path(args.out) / f"{cell}.npz")
+        r.update(evaluate(mem, _before(cell, args), _scenes(cell, args, args.eval), args.seed),
+                 eval=f"{args.eval[0]}-{args.eval[-1]}")
+        write_text_atomic(dest, json.dumps(r, indent=1))
+        print(f"{cell}: rescored", flush=True)
 
 
 def table(folder) -> str:
@@ -157,6 +201,10 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--root", default=str(DEFAULT_PUBLISHED))
+    p.add_argument("--before", default=None,
+                   help="folder of the bundles to retrain (<cell>.npz; default: the shipped)")
+    p.add_argument("--rescore", action="store_true",
+                   help="evaluate the bundles in --out again, no training")
     p.add_argument("--probes", type=int, default=0, help="probe points per pair")
     p.add_argument("--hidden", type=int, default=0, help="the probe MLP's hidden width")
     p.add_argument("--width", type=int, default=0, help="the key tower's hidden width")
@@ -170,6 +218,10 @@ def main(argv=None) -> int:
     args.root = find_published_root(args.root)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.rescore:
+        rescore(args)
+        print(table(out))
+        return 0
     for cell in args.cells.split(","):
         dest = out / f"{cell}.json"
         if dest.is_file():
