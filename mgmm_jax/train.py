@@ -24,7 +24,7 @@ import numpy as np
 from mgmm_jax.errors import MgmmError
 
 TINY = {"experiences": 4, "steps": 6, "variants": 2, "batch": 4, "centroid_variants": 2,
-        "eval_every": 3, "holdout": 0.25}
+        "eval_every": 3, "holdout": 0.25, "retrieval_steps": 3}
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -42,6 +42,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="hallucinated variants per environment and step (default 3)")
     p.add_argument("--steps", type=int, default=2000, help="training steps (default 2000)")
     p.add_argument("--batch", type=int, default=16, help="environments per step (default 16)")
+    p.add_argument("--retrieval-steps", type=int, default=2000,
+                   help="steps of the retrieval encoder trained on the stored paths' check "
+                        "cost (memory.ranking; default 2000); 0 keeps the seed's triplet "
+                        "encoder and its centroids")
     p.add_argument("--latent", type=int, default=30, help="latent size (default 30)")
     p.add_argument("--encoder", choices=("shared", "stacked"), default="shared",
                    help="shared: one convolutional trunk and a small head per pair; stacked: "
@@ -168,6 +172,8 @@ def run(args, log=print) -> Path:
     t0 = time.perf_counter()
     if args.search_tries is not None and args.search_tries < 1:
         raise MgmmError(f"--search-tries must be at least 1, not {args.search_tries}")
+    if args.retrieval_steps < 0:
+        raise MgmmError(f"--retrieval-steps must be >= 0, not {args.retrieval_steps}")
     changes = {k: v for k, v in (("taut", args.taut), ("search_tries", args.search_tries))
                if v is not None}
     ecfg = dataclasses.replace(ExperienceConfig(), **changes)
@@ -242,6 +248,14 @@ def run(args, log=print) -> Path:
                f"that its {DETOUR_FOLDS}-fold cross-validation needs")
         log(f"distances: verified at the default detour {mem.detour:g}, kept for --combine "
             f"auto: {why}")
+    if args.retrieval_steps:
+        from mgmm_jax.memory.ranking import retrain_memory, sized_config
+
+        mem, rres = retrain_memory(mem, [x.scene for x in train_exps],
+                                   sized_config(mem.n_pairs), args.retrieval_steps,
+                                   seed=args.seed, log=log)
+        log(f"retrieval encoder: {args.retrieval_steps} steps on {len(train_exps)} training "
+            f"environments, {rres.seconds:.1f} s")
     path = save_memory(mem, out)
     log(f"memory {cell}: {path} ({os.path.getsize(path) / 1e6:.2f} MB; training "
         f"{res.seconds:.1f} s, {res.images_per_second:.0f} images/s)")
