@@ -249,10 +249,11 @@ def run(args, log=print) -> Path:
         log(f"distances: verified at the default detour {mem.detour:g}, kept for --combine "
             f"auto: {why}")
     if args.retrieval_steps:
-        from mgmm_jax.memory.ranking import retrain_memory, sized_config
+        from mgmm_jax.memory.ranking import PROBES, RankConfig, retrain_memory, sized_config
 
+        rcfg = RankConfig(encoder=dataclasses.replace(PROBES, latent=args.latent))
         mem, rres = retrain_memory(mem, [x.scene for x in train_exps],
-                                   sized_config(mem.n_pairs), args.retrieval_steps,
+                                   sized_config(mem.n_pairs, rcfg), args.retrieval_steps,
                                    seed=args.seed, log=log)
         log(f"retrieval encoder: {args.retrieval_steps} steps on {len(train_exps)} training "
             f"environments, {rres.seconds:.1f} s")

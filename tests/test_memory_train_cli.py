@@ -133,7 +133,8 @@ def test_train_cli_help_explains_every_option():
 
 
 def _train_args(tmp_path, *extra):
-    return ["--cell", "random-4", "--quiet", "--steps", "2", "--variants", "2", "--batch", "4",
+    return ["--cell", "random-4", "--quiet", "--steps", "2", "--retrieval-steps", "2",
+            "--variants", "2", "--batch", "4",
             "--latent", "8", "--centroid-variants", "2", "--holdout", "0.1", "--eval-every",
             "100", "--out", str(tmp_path / "m.npz"), *extra]
 
@@ -201,3 +202,26 @@ def test_train_cli_records_the_scenes_folder_by_its_name(tmp_path, monkeypatch):
     assert main(_train_args(tmp_path, "--work", str(tmp_path / "w"), "--scenes",
                             str(scenes))) == 0
     assert load_memory(tmp_path / "m.npz").meta["scenes"] == "random-4"
+
+
+def test_train_cli_trains_the_retrieval_encoder(tmp_path, monkeypatch, capsys):
+    """The bundle's encoder is the retrieval-trained probe encoder (its centroids the key
+    tower's keys); --retrieval-steps 0 keeps the seed's; a negative count is refused."""
+    from memory_fixture import fixture_experiences
+
+    from mgmm_jax.memory import experiences
+    from mgmm_jax.memory.bundle import load_memory
+    from mgmm_jax.train import main
+
+    exps = list(fixture_experiences("random-4", n=6))
+    monkeypatch.setattr(experiences, "make_experiences", lambda *a, **kw: exps)
+    assert main(_train_args(tmp_path, "--work", str(tmp_path / "w"))) == 0
+    assert "retrieval encoder: 2 steps" in capsys.readouterr().out
+    mem = load_memory(tmp_path / "m.npz")
+    assert mem.encoder.kind == "probes" and mem.keys is not None and mem.latent == 8
+    assert main(_train_args(tmp_path, "--work", str(tmp_path / "w"),
+                            "--retrieval-steps", "0")) == 0
+    assert load_memory(tmp_path / "m.npz").encoder.kind == "shared"
+    capsys.readouterr()
+    assert main(_train_args(tmp_path, "--retrieval-steps", "-1")) == 2
+    assert "--retrieval-steps must be >= 0" in capsys.readouterr().err
