@@ -128,9 +128,10 @@ class MgmmConfig:
     switches to after `search.fallback_after` fruitless rescues (None: never).
 
     `retrieval` (`memory.retrieval.RETRIEVALS`): how the memory finds each pair's paths.
-    "check-all" (the default): every stored path checked in the scene, no encoder (Flax is
-    not imported); "learned": the encoder proposes `candidates` clusters per pair and only
-    those are checked; "paper": the seed's pipeline, the encoder's nearest clusters with
+    "learned" (the default): the encoder proposes `candidates` clusters per pair and only
+    those are checked in the scene (the fastest at equal success and length on held-out
+    published instances, docs/benchmarks.md, "Learned retrieval"); "check-all": every
+    stored path checked, no encoder (Flax is not imported); "paper": the seed's pipeline, the encoder's nearest clusters with
     nothing checked, distances the mean of the top 5 lengths, the map sampled around each
     pair's top-1 path only and the tours run on the predicted distances
     (`memory.guide.map_config`: `map.paths` and `map.costs` are then not read).
@@ -142,7 +143,7 @@ class MgmmConfig:
     search: SearchConfig = MGMM_SEARCH
     lookahead: float = 5.0
     fallback: RoadmapConfig | None = RoadmapConfig()  # noqa: RUF009 (frozen)
-    retrieval: str = "check-all"
+    retrieval: str = "learned"
     candidates: int = 8  # `memory.retrieval.LEARNED_CANDIDATES`
 
     def __post_init__(self):

@@ -230,7 +230,7 @@ def test_refusals(memory, scenes):
         MgmmConfig(retrieval="verified")
     with pytest.raises(MgmmError, match="candidates"):
         MgmmConfig(candidates=0)
-    assert MgmmConfig().retrieval == "check-all"
+    assert MgmmConfig().retrieval == "learned"
     assert apply_settings(MgmmConfig(), ["retrieval=paper"]).retrieval == "paper"
     with pytest.raises(MgmmError, match=r"setting retrieval='best'.*paper, check-all, learned"):
         apply_settings(MgmmConfig(), ["retrieval=best"])
@@ -271,28 +271,35 @@ def test_mgmm_plans_with_each_mode(memory, scenes, mode):
     assert sol.stats["compiles_in_clock"] == 0
 
 
-def test_mgmm_default_plan_is_unchanged(shipped):
-    """check-all (the default) plans random-4-000 as MGMM did on 9050cff, bit for bit, and
-    as "learned" with every cluster a candidate (the older kernel) does."""
+def test_mgmm_check_all_plan_is_unchanged(shipped):
+    """check-all plans random-4-000 as MGMM did on 9050cff, bit for bit (its library and
+    detour are the same; it reads no encoder), and as "learned" with every cluster a
+    candidate does; the default is "learned"."""
     mem, _ = shipped
     scene = mg.load_scene(RANDOM4)
-    sol = mg.plan(scene, "car", "mgmm", seed=0, time_limit=30.0, memory=mem)
+    sol = mg.plan(scene, "car", "mgmm", seed=0, time_limit=30.0, memory=mem,
+                  config=MgmmConfig(retrieval="check-all"))
     assert sol.solved and sol.stats["memory_retrieval"] == "check-all"
     assert hashlib.sha256(np.ascontiguousarray(sol.states).tobytes()).hexdigest() == BEFORE_SHA
     assert sol.goal_order == BEFORE_ORDER and sol.length == BEFORE_LENGTH
     old = mg.plan(scene, "car", "mgmm", seed=0, time_limit=30.0, memory=mem,
                   config=MgmmConfig(retrieval="learned", candidates=mem.centroids.shape[1]))
     np.testing.assert_array_equal(old.states, sol.states)
+    default = mg.plan(scene, "car", "mgmm", seed=0, time_limit=30.0, memory=mem)
+    assert default.solved and default.stats["memory_retrieval"] == "learned"
 
 
 def test_check_all_plans_without_flax():
+    """check-all runs no encoder; the shipped memories' probe encoder is pure JAX, so the
+    default ("learned") imports no Flax either."""
     code = (
         "import sys\n"
         "import mgmm_jax as mg\n"
         "from mgmm_jax.planners import MgmmConfig\n"
-        f"sol = mg.plan(mg.load_scene({str(RANDOM4)!r}), 'car', 'mgmm', seed=0,\n"
-        "              time_limit=30.0, config=MgmmConfig(retrieval='check-all'))\n"
-        "assert sol.solved, sol.reason\n"
+        f"scene = mg.load_scene({str(RANDOM4)!r})\n"
+        "for cfg in (MgmmConfig(retrieval='check-all'), MgmmConfig()):\n"
+        "    sol = mg.plan(scene, 'car', 'mgmm', seed=0, time_limit=30.0, config=cfg)\n"
+        "    assert sol.solved, sol.reason\n"
         "loaded = [m for m in sys.modules if m.split('.')[0] in ('flax', 'optax')\n"
         "          or m == 'mgmm_jax.memory.encoder']\n"
         "assert 'flax' not in sys.modules, loaded\n"
