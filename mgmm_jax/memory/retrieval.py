@@ -541,13 +541,14 @@ class Memory:
             k, c = self.cvalid.shape
             res = [resample(self.path(i, j), CHECK_SPACING) if self.cvalid[i, j]
                    else np.zeros((0, 2)) for i in range(k) for j in range(c)]
-            counts = np.array([len(r) for r in res], np.float32).reshape(k, c)
-            m = int(counts.sum())
+            n = np.array([len(r) for r in res], np.int64)
+            counts = n.astype(np.float32).reshape(k, c)
+            m = int(n.sum())  # not counts.sum(): float32 miscounts past 2^24 points
             pts = np.zeros((max(-(-m // 8192), 1) * 8192, 2), np.float32)
             if m:
                 pts[:m] = np.concatenate([r for r in res if len(r)])
             owner = np.full(len(pts), k * c, np.int32)
-            owner[:m] = np.repeat(np.arange(k * c), counts.reshape(-1).astype(np.int64))
+            owner[:m] = np.repeat(np.arange(k * c), n)
             pr = self.pairs
             lines = [resample(self.points[[a, b]], CHECK_SPACING) for a, b in pr]
             n_l = max(64, -(-max(len(r) for r in lines) // 64) * 64)
