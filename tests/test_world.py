@@ -5,6 +5,7 @@ import dataclasses
 import json
 import math
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -127,9 +128,11 @@ def test_importer_on_real_published_files(published_root):
 
 
 def test_convert_command(published_root, tmp_path, capsys):
+    n = len(list(Path(published_root).glob("Instances/*/*.txt")))
+    assert n >= 6
     assert convert_main([str(published_root), str(tmp_path / "out")]) == 0
     files = sorted((tmp_path / "out").rglob("*.json"))
-    assert len(files) == 6 and "wrote 6 scenes" in capsys.readouterr().out
+    assert len(files) == n and f"wrote {n} scenes" in capsys.readouterr().out
     for f in files:
         mg.load_scene(f)  # every converted file passes the loader's validation
     assert convert_main([str(tmp_path), str(tmp_path / "o2")]) == 2
@@ -143,7 +146,8 @@ def test_convert_module_runs_without_warnings(published_root, tmp_path):
                           str(published_root), str(tmp_path / "out")],
                          capture_output=True, text=True, check=False)
     assert out.returncode == 0, out.stderr
-    assert "wrote 6 scenes" in out.stdout and "RuntimeWarning" not in out.stderr
+    n = len(list(Path(published_root).glob("Instances/*/*.txt")))
+    assert f"wrote {n} scenes" in out.stdout and "RuntimeWarning" not in out.stderr
 
 
 @pytest.mark.slow
