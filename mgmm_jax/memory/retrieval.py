@@ -481,7 +481,7 @@ class Memory:
         meta = dict(self.meta, pruned_to=n)
         return dataclasses.replace(self, centroids=self.centroids[:, :n], cvalid=self.cvalid[:, :n],
                                    lengths=self.lengths[:, :n], path_offsets=off, path_xy=xy,
-                                   meta=meta)
+                                   meta=meta, index=None)  # an index names the dropped too
 
     def path(self, k: int, c: int) -> np.ndarray:
         n = self.centroids.shape[1]
