@@ -138,7 +138,7 @@ def main(argv=None) -> int:
     for j in range(k_pairs):
         for i, q in enumerate(lib[j]):
             lib_pts[j, i, :len(q)], lib_m[j, i, :len(q)], lib_l[j, i] = q, True, lib_len[j][i]
-    _, _, _, line_pts, line_m, _ = mem._checks()
+    _, _, _, line_pts, line_m, _, _ = mem._checks()
     detour = mem.detour if detour is None else detour
 
     @jax.jit

@@ -74,16 +74,15 @@ def pair_index(a: int, b: int, n_points: int) -> int:
     return a * (n_points - 1) + (b if b < a else b - 1)
 
 
-def _query(params, geom, enc: EncoderConfig, rcfg: RasterConfig):
-    """f32[K,D] every pair's latent of the scene."""
+def _query(params, geom, enc: EncoderConfig, rcfg: RasterConfig, wins=None):
+    """f32[K,D] every pair's latent of the scene (wins: its `_scene_windows`, made here if
+    None, to at least the probes' largest radius)."""
     if enc.kind == "probes":  # each pair reads the occupancy at its probes (`probes.py`)
-        from mgmm_jax.memory.augment import windows
         from mgmm_jax.memory.probes import probe_query
-        from mgmm_jax.memory.raster import fine_occupancy, identity_moves
 
-        rot, shift = identity_moves(geom)
-        win = windows(fine_occupancy(geom, rot, shift, rcfg.fine)[None], max(enc.levels))
-        return probe_query(params, win, geom.origin, geom.size, enc.levels)[:, 0]
+        if wins is None:
+            wins = _scene_windows(geom, rcfg, _radius(enc, 0))
+        return probe_query(params, wins[:, None], geom.origin, geom.size, enc.levels)[:, 0]
     from mgmm_jax.memory.encoder import encode  # Flax: only where the image encoder runs
 
     return encode(params, rasterize(geom, rcfg)[None], enc)[:, 0]
@@ -98,17 +97,18 @@ def _distances(lat, centroids):
         (-1,) + (1,) * (c2.ndim - 1)), 0.0))
 
 
-def _latent_distances(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: RasterConfig):
+def _latent_distances(params, geom, centroids, cvalid, enc: EncoderConfig, rcfg: RasterConfig,
+                      wins=None):
     """(f32[K,C] latent distance of the scene to every cluster (inf: padding), f32[K,D])."""
-    lat = _query(params, geom, enc, rcfg)
+    lat = _query(params, geom, enc, rcfg, wins)
     return jnp.where(cvalid, _distances(lat, centroids), jnp.inf), lat
 
 
 def _indexed_nearest(params, geom, centroids, cvalid, index, enc, rcfg, cand: int,
-                     nprobe: int):
+                     nprobe: int, wins=None):
     """(i32[K,cand] clusters, f32[K,cand] latent distances (inf: none)) from the `nprobe`
     lists of `index` (`KeyIndex`) nearest to each pair's latent, exact within them."""
-    lat = _query(params, geom, enc, rcfg)
+    lat = _query(params, geom, enc, rcfg, wins)
     _, lists = jax.lax.top_k(-_distances(lat, index.coarse), nprobe)  # K,np
     ids = jnp.take_along_axis(index.members, lists[..., None], axis=1).reshape(
         lists.shape[0], -1)  # K,np*M (-1: padding)
@@ -177,14 +177,19 @@ DETOUR = 2.0  # m of predicted detour per metre of a path that runs through an o
 CHECK_WINDOW = 1  # fine pixels around a check point that must hold no obstacle sample
 
 
-def _scene_window(geom, rcfg: RasterConfig, window: int = 1):
-    """bool[F,F]: fine pixels with an obstacle sample within `window` pixels (Chebyshev)."""
+def _radius(enc: EncoderConfig, window: int) -> int:
+    """The largest window radius a kernel reads: the check's and the probe encoder's."""
+    return max(window, max(enc.levels) if enc.kind == "probes" else 0)
+
+
+def _scene_windows(geom, rcfg: RasterConfig, radius: int):
+    """bool[R+1,F,F]: fine pixels with an obstacle sample within r pixels (Chebyshev), r =
+    0..radius: made once per scene for the check and the probes alike."""
     from mgmm_jax.memory.augment import windows
     from mgmm_jax.memory.raster import fine_occupancy, identity_moves
 
     rot, shift = identity_moves(geom)
-    occ = fine_occupancy(geom, rot, shift, rcfg.fine)
-    return windows(occ[None], window)[window, 0]
+    return windows(fine_occupancy(geom, rot, shift, rcfg.fine)[None], radius)[:, 0]
 
 
 def _blocked(win, geom, pts, mask, rcfg: RasterConfig):
@@ -195,18 +200,21 @@ def _blocked(win, geom, pts, mask, rcfg: RasterConfig):
     return jnp.sum(win[ij[..., 1], ij[..., 0]] & mask, axis=-1)
 
 
-def _cluster_hits(geom, pts, owner, n_pairs: int, n_c: int, rcfg: RasterConfig,
-                  window: int):
-    """(i32[K,C] blocked check points of every cluster, the scene's window grid)."""
+def _scene_window(geom, rcfg: RasterConfig, window: int = 1):
+    """bool[F,F]: fine pixels with an obstacle sample within `window` pixels (Chebyshev)."""
+    return _scene_windows(geom, rcfg, window)[window]
+
+
+def _cluster_hits(win, geom, pts, owner, n_pairs: int, n_c: int, rcfg: RasterConfig):
+    """i32[K,C] blocked check points of every cluster on the window grid win bool[F,F]."""
     from mgmm_jax.memory.augment import path_pixels
 
-    win = _scene_window(geom, rcfg, window)
     ij = path_pixels(pts, geom, rcfg.fine)
     hit = win[ij[:, 1], ij[:, 0]].astype(jnp.int32)
     # Sorted segment ids: 0.5 ms for 370k points on XLA:CPU, where cumsum took 7.6 ms.
     per = jax.ops.segment_sum(hit, owner, num_segments=n_pairs * n_c + 1,
                               indices_are_sorted=True)
-    return per[:-1].reshape(n_pairs, n_c), win
+    return per[:-1].reshape(n_pairs, n_c)
 
 
 @aot.jit(static_argnames=("enc", "rcfg", "k", "out", "by_cost", "window"))
@@ -236,13 +244,15 @@ def ranked_kernel(params, geom, centroids, cvalid, lengths, pts, owner, counts, 
         points of the straight segments).
     """
     n_pairs, n_c = counts.shape
-    d, _ = _latent_distances(params, geom, centroids, cvalid, enc, rcfg)
+    wins = _scene_windows(geom, rcfg, _radius(enc, window))
+    win = wins[window]
+    d, _ = _latent_distances(params, geom, centroids, cvalid, enc, rcfg, wins)
     if k < n_c:  # only the k nearest are candidates
         kth = -jax.lax.top_k(-d, k)[0][:, -1:]
         d_cand = jnp.where(d <= kth, d, jnp.inf)
     else:
         d_cand = d
-    hits, win = _cluster_hits(geom, pts, owner, n_pairs, n_c, rcfg, window)
+    hits = _cluster_hits(win, geom, pts, owner, n_pairs, n_c, rcfg)
     real = jnp.isfinite(d_cand)
     clear = jnp.where(real, 1.0 - hits / jnp.maximum(counts, 1.0), -1.0)
     if by_cost:
@@ -278,7 +288,8 @@ def check_all_kernel(geom, cvalid, lengths, pts, owner, counts, line, lmask, det
         padding), i32[K] blocked check points of the straight segments).
     """
     n_pairs, n_c = counts.shape
-    hits, win = _cluster_hits(geom, pts, owner, n_pairs, n_c, rcfg, window)
+    win = _scene_windows(geom, rcfg, window)[window]
+    hits = _cluster_hits(win, geom, pts, owner, n_pairs, n_c, rcfg)
     clear = jnp.where(cvalid, 1.0 - hits / jnp.maximum(counts, 1.0), -1.0)
     cost = jnp.where(cvalid, lengths + detour * CHECK_SPACING * hits, jnp.inf)
     neg, idx = jax.lax.top_k(-cost, out)
@@ -303,13 +314,14 @@ def learned_kernel(params, geom, centroids, cvalid, lengths, pts, starts, counts
         (idx i32[K,out], latent distance f32[K,out] (inf: padding), clear share f32[K,out],
         cost f32[K,out], i32[K] blocked check points of the straight segments).
     """
+    wins = _scene_windows(geom, rcfg, _radius(enc, window))
     if index is None:
-        d, _ = _latent_distances(params, geom, centroids, cvalid, enc, rcfg)
+        d, _ = _latent_distances(params, geom, centroids, cvalid, enc, rcfg, wins)
         neg, idx = jax.lax.top_k(-d, cand)
         dc = -neg
     else:
         idx, dc = _indexed_nearest(params, geom, centroids, cvalid, index, enc, rcfg, cand,
-                                   nprobe)
+                                   nprobe, wins)
 
     def take(a, i=idx):
         return jnp.take_along_axis(a, i, axis=1)
@@ -318,7 +330,7 @@ def learned_kernel(params, geom, centroids, cvalid, lengths, pts, starts, counts
     j = jnp.arange(lmax)
     mask = j < n[..., None]
     p = pts[jnp.where(mask, take(starts)[..., None] + j, 0)]  # K,cand,L,2
-    win = _scene_window(geom, rcfg, window)
+    win = wins[window]
     hits = _blocked(win, geom, p, mask, rcfg)
     real = jnp.isfinite(dc)
     clear = jnp.where(real, 1.0 - hits / jnp.maximum(n, 1.0), -1.0)
